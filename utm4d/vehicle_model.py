@@ -1,18 +1,35 @@
-"""PX4-like multicopter under offboard velocity control (ENU metres, seconds).
+"""PX4-like multicopter under offboard velocity control (ENU metres, seconds; x east, y north, z up).
 
-Shared by the offline tracker (``utm4d track``) and the mocked MAVLink PX4 (``utm4d sim``).
-Structure, each stage named after what PX4 / its SIH simulator does:
+Shared by the offline tracker (``utm4d track``) and the mocked MAVLink PX4 (``utm4d sim``), so a
+follower meets the same vehicle offline and over the link. Pure numerics, no I/O. Structure, each
+stage named after what PX4 (mc_pos_control) or its SIH simulator does:
 
-    setpoint --dead time--> position P loop (MPC_XY_P, MPC_Z_P) --speed limits--> velocity PID
-    (MPC_*_VEL_P/I/D_ACC) --acc/jerk limits--> attitude / thrust first-order lag --> rigid body with
-    linear drag (SIH_KDV / SIH_MASS) against the air (mean wind + gusts) + slow hover drift --> ground.
+    setpoint --dead time--> position P loop (MPC_XY_P, MPC_Z_P) + velocity feed-forward
+      --speed limits (MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/_DN)--> velocity PID (MPC_*_VEL_P/I/D_ACC)
+      on a latent velocity estimate --acc limits (MPC_ACC_HOR_MAX, MPC_ACC_UP/DOWN_MAX, tilt)
+      + jerk limit (MPC_JERK_MAX), tracking anti-windup--> attitude / thrust first-order lag
+      --> rigid body: linear drag SIH_KDV/SIH_MASS against the air (mean wind + gusts)
+      + a random disturbance acceleration --> ground at z = 0.
 
-Calibrated to a real PX4 SITL (SIH quad, default parameters) flown from MAVSDK with offboard
-velocity-NED steps; see :func:`step_metrics` and ``tests/test_vehicle_model.py``.
+Gravity is taken as perfectly compensated (hover thrust known), so accelerations are relative to
+hover. Integration: fixed internal steps of at most ``MAX_SUBSTEP`` (5 ms, i.e. 200 Hz).
+
+Calibration (default parameters) to a real PX4 SITL (SIH quad, default parameters) flown from
+MAVSDK 4.1 with offboard velocity-NED steps; ``python -m utm4d.vehicle_model`` prints the model's
+figures next to SITL's (:data:`SITL_FIGURES`), ``tests/test_vehicle_model.py`` asserts them:
+horizontal 2 m/s step: dead time 0.3-0.4 s, 63 % in 0.8-1.4 s, 90 % in 1.7-4.2 s (of the value at
+5 s), no overshoot, 1.6-1.8 m/s after 5 s (SIH drag against P 1.8 / I 0.4); vertical +-1 m/s:
+0.2 s, 63 % in 0.3-0.7 s, 1-6 % overshoot; SIH_KDV 0.2: 63 % in 0.8 s, 90 % in 1.2 s, 2-9 %
+overshoot; velocity lags a smooth command by 0.5-0.7 s horizontally, 0.25-0.35 s vertically;
+holding a position wanders +-0.5-1 m (seeded, bounded). The in-flight disturbance DRIFT_ACC_XY is
+set so that the reference carrot chaser (look-ahead 1.5 m, 20 Hz) gets about SITL's errors on the
+paper's straight plan (SITL: space mean 0.117 / max 0.566 m): ``utm4d track
+flightplans/single.yaml --follower carrot`` gave 0.137 / 0.429 m here.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, replace
 
@@ -23,13 +40,18 @@ G = 9.80665  # m/s^2
 
 @dataclass
 class PX4Params:
-    """PX4 parameters (named and defaulted as in PX4) plus documented model-only terms."""
+    """PX4 parameters (named and defaulted as in PX4 v1.14+) plus documented model-only terms.
+
+    The model-only terms are what the PX4 parameters cannot say about a real (SITL) vehicle:
+    transport and estimator delays, attitude/thrust lag, anti-windup, the random disturbances that
+    make a PX4 wander in hold, gusts and the GNSS error. They are calibrated, not free knobs:
+    change them and the step figures in the module docstring no longer hold."""
 
     # --- PX4 multicopter position control (mc_pos_control), PX4 defaults ---
     MPC_XY_VEL_MAX: float = 12.0  # m/s, horizontal speed limit
     MPC_Z_VEL_MAX_UP: float = 3.0  # m/s, climb speed limit
     MPC_Z_VEL_MAX_DN: float = 1.5  # m/s, descent speed limit
-    MPC_ACC_HOR_MAX: float = 5.0  # m/s^2, horizontal acceleration limit
+    MPC_ACC_HOR_MAX: float = 5.0  # m/s^2, horizontal acceleration limit (on the P+D transient)
     MPC_ACC_UP_MAX: float = 4.0  # m/s^2, upward acceleration limit
     MPC_ACC_DOWN_MAX: float = 3.0  # m/s^2, downward acceleration limit
     MPC_JERK_MAX: float = 8.0  # m/s^3, jerk limit on the acceleration setpoint
@@ -50,29 +72,45 @@ class PX4Params:
     SIH_KDV: float = 1.0  # N/(m/s), linear translational drag
     SIH_MASS: float = 1.0  # kg
     # --- model-only terms (not PX4 parameters) ---
-    DEAD_TIME_XY: float = 0.25  # s, command-to-response transport delay, horizontal
-    DEAD_TIME_Z: float = 0.12  # s, command-to-response transport delay, vertical
-    ATT_TAU_XY: float = 0.12  # s, attitude (tilt) first-order lag: acc setpoint -> achieved acc
+    DEAD_TIME_XY: float = 0.10  # s, command-to-response transport delay, horizontal
+    DEAD_TIME_Z: float = 0.03  # s, command-to-response transport delay, vertical
+    ATT_TAU_XY: float = 0.14  # s, attitude (tilt) first-order lag: acc setpoint -> achieved acc
     THR_TAU_Z: float = 0.05  # s, thrust first-order lag, vertical
-    EST_DELAY: float = 0.0  # s, in-loop latency of the velocity estimate the controller sees
-    DRIFT_ACC_XY: float = 0.3  # m/s^2, std of the slow random hover disturbance, horizontal
-    DRIFT_ACC_Z: float = 0.2  # m/s^2, same, vertical
-    DRIFT_TC: float = 4.0  # s, correlation time of the hover disturbance
+    EST_DELAY_XY: float = 0.27  # s, in-loop latency of the velocity estimate the controller sees
+    EST_DELAY_Z: float = 0.1  # s, same, vertical
+    ARW_GAIN_XY: float = 2.0  # -, tracking anti-windup: the integrator sees the error minus
+    ARW_GAIN_Z: float = 1.0  # -   (ARW_GAIN / P) * the acceleration cut by the acc/jerk limits
+    DRIFT_ACC_XY: float = 0.7  # m/s^2, std of the random disturbance acceleration (turbulence,
+    DRIFT_ACC_Z: float = 0.2  # m/s^2   unmodelled aerodynamics), horizontal / vertical
+    DRIFT_TC: float = 4.0  # s, correlation time of that disturbance
+    HOLD_DRIFT_XY: float = 0.4  # m, std of the slow wander of the held point while under position
+    HOLD_DRIFT_Z: float = 0.5  # m   control (hold, takeoff, land; PX4 SITL wanders +-0.5-1 m)
+    HOLD_DRIFT_TC: float = 10.0  # s, correlation time of that wander (starts at 0 on each hold)
+    HOLD_DRIFT_MAX: float = 1.0  # m, bound of the wander per axis
     GUST_INTENSITY: float = 0.3  # -, gust std as a fraction of the mean wind speed
     GUST_TC: float = 2.0  # s, gust correlation time
     GNSS_TC: float = 1.0  # s, correlation time of the (EKF-smoothed) GNSS position error
     GNSS_VEL_RATIO: float = 0.2  # 1/s, velocity-noise std per metre of position-noise std
 
 
-def _ou_step(state: np.ndarray, std: float | np.ndarray, tc: float, dt: float,
-             rng: np.random.Generator) -> np.ndarray:
-    """Exact Ornstein-Uhlenbeck update with stationary std ``std`` and correlation time ``tc`` (s)."""
-    a = np.exp(-dt / tc)
-    return a * state + np.sqrt(1.0 - a * a) * std * rng.standard_normal(state.shape)
+class _Noise:
+    """Seeded standard normals drawn in blocks (one generator call per 512 substeps)."""
+
+    def __init__(self, rng: np.random.Generator, width: int):
+        self.rng, self.width, self.block, self.i = rng, width, np.empty((0, width)), 0
+
+    def row(self) -> list[float]:
+        if self.i >= len(self.block):
+            self.block, self.i = self.rng.standard_normal((512, self.width)).tolist(), 0
+        self.i += 1
+        return self.block[self.i - 1]
 
 
 class VehicleModel:
-    """Multicopter under PX4 offboard velocity control, ENU frame (x east, y north, z up), metres."""
+    """Multicopter under PX4 offboard velocity control, ENU frame (x east, y north, z up), metres.
+
+    ``position`` / ``velocity`` are the true state (numpy (3,) arrays, may be assigned);
+    :meth:`measured_position` adds the GNSS error. Gust strength is fixed at creation."""
 
     MAX_SUBSTEP = 0.005  # s, internal integration step (step() subdivides longer dt)
 
@@ -80,9 +118,9 @@ class VehicleModel:
                  wind_mps: float = 0.0, noise_m: float = 0.0, seed: int | None = None,
                  ideal: bool = False, wind_dir_deg: float | None = None):
         """``wind_mps``: mean horizontal wind speed (m/s), blowing *towards* ``wind_dir_deg``
-        (ENU heading, 0 = east, 90 = north; drawn from the seed when None), with gusts.
-        ``noise_m``: std of the GNSS position error (m) in :meth:`measured_position`."""
-        self.params = params or PX4Params()
+        (ENU heading, 0 = east, 90 = north; drawn from the seed when None), with gusts of
+        GUST_INTENSITY * wind_mps std. ``noise_m``: std of the GNSS position error (m)."""
+        self.params = par = params or PX4Params()
         self.ideal = ideal
         self.noise_m = float(noise_m)
         self.rng = np.random.default_rng(seed)
@@ -90,184 +128,255 @@ class VehicleModel:
         self.position[2] = max(self.position[2], 0.0)
         self.velocity = np.zeros(3)
         self.time = 0.0
-        self.on_ground = self.position[2] <= 0.0
-        self._acc = np.zeros(3)  # achieved acceleration from thrust/tilt (excl. drag), m/s^2
-        self._acc_sp = np.zeros(3)  # jerk-limited acceleration setpoint, m/s^2
-        self._vel_int = np.zeros(3)  # velocity-PID integrator, m/s^2
-        self._vdot = np.zeros(3)  # last velocity derivative, m/s^2 (for the D term)
-        self._vhist: deque = deque([(-np.inf, np.zeros(3), np.zeros(3))])  # (t, v, vdot) for EST_DELAY
-        self._drift = np.zeros(3)  # hover disturbance acceleration, m/s^2
-        self._gust = np.zeros(3)  # gust wind, m/s
+        self.on_ground = bool(self.position[2] <= 0.0)
+        direction = (math.radians(wind_dir_deg) if wind_dir_deg is not None
+                     else float(self.rng.uniform(0.0, 2.0 * math.pi)))
+        self.wind_mean = float(wind_mps) * np.array([math.cos(direction), math.sin(direction), 0.0])
+        g = par.GUST_INTENSITY * abs(float(wind_mps))
+        self._gust_std = (g, g, 0.3 * g)
+        self._noise = _Noise(self.rng, 15)
+        self._acc = [0.0, 0.0, 0.0]  # achieved thrust/tilt acceleration (excl. drag), m/s^2
+        self._acc_sp = [0.0, 0.0, 0.0]  # jerk-limited acceleration setpoint, m/s^2
+        self._vel_int = [0.0, 0.0, 0.0]  # velocity-PID integrator, m/s^2
+        self._vdot = [0.0, 0.0, 0.0]  # velocity derivative, m/s^2 (for the D term)
+        self._drift = [0.0, 0.0, 0.0]  # random disturbance acceleration, m/s^2
+        self._hold_off = [0.0, 0.0, 0.0]  # wander of the held point, m
+        self._gust = [0.0, 0.0, 0.0]  # gust wind, m/s
         self._gnss = np.zeros(3)  # GNSS position error, m
         self._gnss_v = np.zeros(3)  # GNSS velocity error, m/s
-        direction = (np.deg2rad(wind_dir_deg) if wind_dir_deg is not None
-                     else self.rng.uniform(0.0, 2.0 * np.pi))
-        self.wind_mean = float(wind_mps) * np.array([np.cos(direction), np.sin(direction), 0.0])
-        self._wind_std = self.params.GUST_INTENSITY * abs(float(wind_mps)) * np.array([1.0, 1.0, 0.3])
-        # dead-time buffer of (time, velocity_sp | None, position_sp | None)
-        self._hold = self.position.copy()
-        self._cmds: deque = deque([(-np.inf, None, self._hold.copy())])
+        # (t, velocity, vdot) history for the in-loop estimate latency EST_DELAY_*
+        self._vhist: deque = deque([(-math.inf, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))])
+        # dead-time buffer of (time, velocity_sp | None, position_sp | None), tuples of floats
+        self._hold = tuple(self.position.tolist())
+        self._holding = True
+        self._cmds: deque = deque([(-math.inf, None, self._hold)])
 
     # ---------------------------------------------------------------- public API
     @property
+    def params(self) -> PX4Params:
+        """The PX4 parameters; assigning a new PX4Params (e.g. on PARAM_SET) takes effect at once."""
+        return self._params
+
+    @params.setter
+    def params(self, value: PX4Params) -> None:
+        self._params = value
+        self._coef = {}
+
+    @property
     def wind(self) -> np.ndarray:
         """Current air velocity (mean + gusts), ENU m/s."""
-        return self.wind_mean + self._gust
+        return self.wind_mean + np.array(self._gust)
 
     def measured_position(self) -> np.ndarray:
         """Position as GNSS/EKF reports it: true + correlated error of std ``noise_m``, ENU m."""
         return self.position + self._gnss
 
     def measured_velocity(self) -> np.ndarray:
-        """Velocity as the EKF reports it, ENU m/s."""
+        """Velocity as the EKF reports it: true + correlated error, ENU m/s."""
         return self.velocity + self._gnss_v
 
     def step(self, dt: float, velocity_sp: np.ndarray | None = None,
              position_sp: np.ndarray | None = None) -> None:
         """Advance by dt seconds under a velocity setpoint (ENU m/s) or a position setpoint (ENU m)
         (position hold / takeoff / land use position_sp; None for both = hold current position).
-        Both given = position setpoint with velocity feed-forward, as PX4 does."""
+        Both given = position setpoint with velocity feed-forward, as PX4 does; a NaN component
+        means "not set" as in MAVLink (no position control on that channel / no feed-forward)."""
         if dt <= 0:
             return
         self._command(velocity_sp, position_sp)
-        n = max(1, int(np.ceil(dt / self.MAX_SUBSTEP - 1e-9)))
+        n = max(1, math.ceil(dt / self.MAX_SUBSTEP - 1e-9))
         h = dt / n
         for _ in range(n):
             self._substep(h)
 
     def advance(self, duration: float, velocity_sp=None, position_sp=None, dt: float = 0.005) -> None:
         """Fixed internal steps (integration faster than real time)."""
-        n = int(round(duration / dt))
-        for _ in range(n):
+        for _ in range(int(round(duration / dt))):
             self.step(dt, velocity_sp, position_sp)
 
     # ---------------------------------------------------------------- internals
     def _command(self, velocity_sp, position_sp) -> None:
-        v = None if velocity_sp is None else np.asarray(velocity_sp, dtype=float).reshape(3)
-        p = None if position_sp is None else np.asarray(position_sp, dtype=float).reshape(3)
+        v = None if velocity_sp is None else tuple(  # NaN velocity component = no feed-forward
+            np.nan_to_num(np.asarray(velocity_sp, float).reshape(3), nan=0.0).tolist())
+        p = None if position_sp is None else tuple(np.asarray(position_sp, float).reshape(3).tolist())
         if v is None and p is None:  # hold: latch the position where the hold began
-            last = self._cmds[-1]
-            if not (last[1] is None and last[2] is not None and np.array_equal(last[2], self._hold)):
-                self._hold = self.position.copy()
+            if not self._holding:
+                self._hold = tuple(self.position.tolist())
+            self._holding = True
             p = self._hold
+        else:
+            self._holding = False
         last = self._cmds[-1]
-        if _same(last[1], v) and _same(last[2], p):
-            return
-        self._cmds.append((self.time, v, None if p is None else p.copy()))
+        if last[1] != v or last[2] != p:
+            self._cmds.append((self.time, v, p))
+
+    def _coefficients(self, h: float) -> tuple:
+        """Per-substep constants (cached per step length h)."""
+        c = self._coef.get(h)
+        if c is None:
+            par = self.params
+
+            def ou(tc: float) -> tuple[float, float]:
+                a = math.exp(-h / tc)
+                return a, math.sqrt(1.0 - a * a)
+
+            c = (ou(par.DRIFT_TC), ou(par.HOLD_DRIFT_TC), ou(par.GUST_TC), ou(par.GNSS_TC),
+                 1.0 - math.exp(-h / par.ATT_TAU_XY), 1.0 - math.exp(-h / par.THR_TAU_Z))
+            self._coef[h] = c
+        return c
 
     def _delayed(self) -> tuple[tuple, tuple]:
         """The commands in effect now for the horizontal and vertical channels (after dead time)."""
-        par = self.params
-        d_max = max(par.DEAD_TIME_XY, par.DEAD_TIME_Z) if not self.ideal else 0.0
-        while len(self._cmds) > 1 and self._cmds[1][0] <= self.time - d_max:
-            self._cmds.popleft()
+        par, cmds = self.params, self._cmds
         if self.ideal:
-            return self._cmds[-1], self._cmds[-1]
-        out = []
-        for d in (par.DEAD_TIME_XY, par.DEAD_TIME_Z):
-            cmd = self._cmds[0]
-            for c in self._cmds:
-                if c[0] <= self.time - d:
-                    cmd = c
-                else:
-                    break
-            out.append(cmd)
-        return out[0], out[1]
-
-    def _velocity_setpoint(self, cmd_xy, cmd_z) -> np.ndarray:
-        """Position P loop + feed-forward, then PX4's speed limits, ENU m/s."""
-        par = self.params
-        vsp = np.zeros(3)
-        for cmd, sl in ((cmd_xy, slice(0, 2)), (cmd_z, slice(2, 3))):
-            v, p = cmd[1], cmd[2]
-            k = par.MPC_XY_P if sl.start == 0 else par.MPC_Z_P
-            if v is not None:
-                vsp[sl] = v[sl]
-            if p is not None:
-                vsp[sl] += k * (p[sl] - self.position[sl])
-        vxy = np.hypot(vsp[0], vsp[1])
-        if vxy > par.MPC_XY_VEL_MAX:
-            vsp[:2] *= par.MPC_XY_VEL_MAX / vxy
-        vsp[2] = np.clip(vsp[2], -par.MPC_Z_VEL_MAX_DN, par.MPC_Z_VEL_MAX_UP)
-        return vsp
+            while len(cmds) > 1:
+                cmds.popleft()
+            return cmds[0], cmds[0]
+        t_xy, t_z = self.time - par.DEAD_TIME_XY, self.time - par.DEAD_TIME_Z
+        t_min = min(t_xy, t_z)
+        while len(cmds) > 1 and cmds[1][0] <= t_min:
+            cmds.popleft()
+        return _latest(cmds, t_xy), _latest(cmds, t_z)
 
     def _substep(self, h: float) -> None:
         par = self.params
+        (a_dr, b_dr), (a_ho, b_ho), (a_gu, b_gu), (a_gn, b_gn), f_xy, f_z = self._coefficients(h)
+        nz = self._noise.row()
         cmd_xy, cmd_z = self._delayed()
-        vsp = self._velocity_setpoint(cmd_xy, cmd_z)
-        if self.ideal:
-            self.velocity = vsp
+        px, py, pz = self.position.tolist()
+        vx, vy, vz = self.velocity.tolist()
+        ground = self.on_ground
+        # wander of the held point: only under position control, in the air, from 0 on each hold
+        ho = self._hold_off
+        p_xy, p_z = cmd_xy[2], cmd_z[2]  # NaN components = that channel not position-controlled
+        pos_xy = p_xy is not None and p_xy[0] == p_xy[0] and p_xy[1] == p_xy[1]
+        pos_z = p_z is not None and p_z[2] == p_z[2]
+        if self.ideal or ground or not (pos_xy or pos_z):
+            ho[0] = ho[1] = ho[2] = 0.0
         else:
-            self._dynamics(h, vsp)
-        self.position = self.position + self.velocity * h
-        if self.noise_m > 0:
-            self._gnss = _ou_step(self._gnss, self.noise_m, par.GNSS_TC, h, self.rng)
-            self._gnss_v = _ou_step(self._gnss_v, self.noise_m * par.GNSS_VEL_RATIO, par.GNSS_TC, h,
-                                    self.rng)
-        # ground at z = 0
-        if self.position[2] <= 0.0 and self.velocity[2] <= 0.0:
-            self.position[2] = 0.0
-            self.velocity = np.zeros(3)
-            self._acc = np.zeros(3)
-            self._acc_sp[:2] = 0.0
-            self._vel_int[:2] = 0.0
-            self._acc_sp[2] = max(self._acc_sp[2], 0.0)
-            self._vel_int[2] = max(self._vel_int[2], 0.0)
+            m = par.HOLD_DRIFT_MAX
+            for i, on, std in ((0, pos_xy, par.HOLD_DRIFT_XY), (1, pos_xy, par.HOLD_DRIFT_XY),
+                               (2, pos_z, par.HOLD_DRIFT_Z)):
+                ho[i] = min(m, max(-m, a_ho * ho[i] + b_ho * std * nz[i])) if on else 0.0
+        # velocity setpoint: feed-forward + position P loop, then PX4's speed limits
+        sx = sy = sz = 0.0
+        v = cmd_xy[1]
+        if v is not None:
+            sx, sy = v[0], v[1]
+        if pos_xy:
+            sx += par.MPC_XY_P * (p_xy[0] + ho[0] - px)
+            sy += par.MPC_XY_P * (p_xy[1] + ho[1] - py)
+        v = cmd_z[1]
+        if v is not None:
+            sz = v[2]
+        if pos_z:
+            sz += par.MPC_Z_P * (p_z[2] + ho[2] - pz)
+        n = math.hypot(sx, sy)
+        if n > par.MPC_XY_VEL_MAX:
+            sx, sy = sx * par.MPC_XY_VEL_MAX / n, sy * par.MPC_XY_VEL_MAX / n
+        sz = min(par.MPC_Z_VEL_MAX_UP, max(-par.MPC_Z_VEL_MAX_DN, sz))
+        if self.ideal:
+            vx, vy, vz = sx, sy, sz
+        else:
+            vx, vy, vz = self._dynamics(h, (sx, sy, sz), (vx, vy, vz), nz, a_dr, b_dr, a_gu, b_gu,
+                                        f_xy, f_z)
+        px, py, pz = px + vx * h, py + vy * h, pz + vz * h
+        # ground at z = 0: cannot go below, no sliding, integrators of a landed PX4 reset
+        if pz <= 0.0 and vz <= 0.0:
+            pz, vx, vy, vz = 0.0, 0.0, 0.0, 0.0
+            self._acc = [0.0, 0.0, 0.0]
+            self._acc_sp = [0.0, 0.0, max(self._acc_sp[2], 0.0)]
+            self._vel_int = [0.0, 0.0, max(self._vel_int[2], 0.0)]
             self.on_ground = True
         else:
             self.on_ground = False
+        self.position = np.array((px, py, pz))
+        self.velocity = np.array((vx, vy, vz))
+        if self.noise_m > 0.0:
+            sp, sv = self.noise_m, self.noise_m * par.GNSS_VEL_RATIO
+            self._gnss = a_gn * self._gnss + b_gn * sp * np.array(nz[9:12])
+            self._gnss_v = a_gn * self._gnss_v + b_gn * sv * np.array(nz[12:15])
         self.time += h
 
-    def _dynamics(self, h: float, vsp: np.ndarray) -> None:
+    def _dynamics(self, h, vsp, vel, nz, a_dr, b_dr, a_gu, b_gu, f_xy, f_z):
+        """Velocity PID -> acc/jerk limits -> attitude/thrust lag -> rigid body with drag.
+        Returns the new true velocity (ENU m/s)."""
         par = self.params
-        d = par.EST_DELAY
+        # the controller sees the velocity (and its derivative) EST_DELAY_* late
         hist = self._vhist
-        hist.append((self.time, self.velocity, self._vdot))
-        while len(hist) > 1 and hist[1][0] <= self.time - d:
+        hist.append((self.time, vel, tuple(self._vdot)))
+        t_xy, t_z = self.time - par.EST_DELAY_XY, self.time - par.EST_DELAY_Z
+        t_min = min(t_xy, t_z)
+        while len(hist) > 1 and hist[1][0] <= t_min:
             hist.popleft()
-        _, v_est, vdot_est = hist[0]
-        err = vsp - v_est
-        kp = np.array([par.MPC_XY_VEL_P_ACC, par.MPC_XY_VEL_P_ACC, par.MPC_Z_VEL_P_ACC])
-        ki = np.array([par.MPC_XY_VEL_I_ACC, par.MPC_XY_VEL_I_ACC, par.MPC_Z_VEL_I_ACC])
-        kd = np.array([par.MPC_XY_VEL_D_ACC, par.MPC_XY_VEL_D_ACC, par.MPC_Z_VEL_D_ACC])
-        acc_des = kp * err + self._vel_int - kd * vdot_est
-        # acceleration limits (horizontal norm, vertical up/down), PX4-like anti-windup
-        a_hor_max = min(par.MPC_ACC_HOR_MAX, G * np.tan(np.deg2rad(par.MPC_TILTMAX_AIR)))
-        axy = np.hypot(acc_des[0], acc_des[1])
-        sat_xy = axy > a_hor_max
-        if sat_xy:
-            acc_des[:2] *= a_hor_max / axy
-        az = np.clip(acc_des[2], -par.MPC_ACC_DOWN_MAX, par.MPC_ACC_UP_MAX)
-        sat_z = az != acc_des[2]
-        acc_des[2] = az
-        if not sat_xy:
-            self._vel_int[:2] += ki[:2] * err[:2] * h
-        if not (sat_z and np.sign(err[2]) == np.sign(acc_des[2])):
-            self._vel_int[2] += ki[2] * err[2] * h
+        e_xy, e_z = _latest(hist, t_xy), _latest(hist, t_z)
+        ve = (e_xy[1][0], e_xy[1][1], e_z[1][2])
+        de = (e_xy[2][0], e_xy[2][1], e_z[2][2])
+        kp = (par.MPC_XY_VEL_P_ACC, par.MPC_XY_VEL_P_ACC, par.MPC_Z_VEL_P_ACC)
+        ki = (par.MPC_XY_VEL_I_ACC, par.MPC_XY_VEL_I_ACC, par.MPC_Z_VEL_I_ACC)
+        kd = (par.MPC_XY_VEL_D_ACC, par.MPC_XY_VEL_D_ACC, par.MPC_Z_VEL_D_ACC)
+        vi = self._vel_int
+        err = [vsp[i] - ve[i] for i in range(3)]
+        acc_des = [kp[i] * err[i] + vi[i] - kd[i] * de[i] for i in range(3)]
+        # Horizontally MPC_ACC_HOR_MAX caps the transient (P + D) part; the integrator, which holds
+        # the trim against drag and wind, may use up to the tilt limit g*tan(MPC_TILTMAX_AIR), so
+        # top speed in still air is g*tan(tilt) / (SIH_KDV/SIH_MASS) as in SIH.
+        tx, ty = acc_des[0] - vi[0], acc_des[1] - vi[1]
+        n = math.hypot(tx, ty)
+        if n > par.MPC_ACC_HOR_MAX:
+            tx, ty = tx * par.MPC_ACC_HOR_MAX / n, ty * par.MPC_ACC_HOR_MAX / n
+        cap = [vi[0] + tx, vi[1] + ty, acc_des[2]]  # after the P-part cap, before the limits
+        a_tilt = G * math.tan(math.radians(par.MPC_TILTMAX_AIR))
+        lim = list(cap)
+        n = math.hypot(lim[0], lim[1])
+        if n > a_tilt:
+            lim[0], lim[1] = lim[0] * a_tilt / n, lim[1] * a_tilt / n
+        lim[2] = min(par.MPC_ACC_UP_MAX, max(-par.MPC_ACC_DOWN_MAX, lim[2]))
         # jerk limit on the acceleration setpoint
         dj = par.MPC_JERK_MAX * h
-        self._acc_sp = self._acc_sp + np.clip(acc_des - self._acc_sp, -dj, dj)
-        # attitude / thrust lag
-        tau = np.array([par.ATT_TAU_XY, par.ATT_TAU_XY, par.THR_TAU_Z])
-        self._acc = self._acc + (self._acc_sp - self._acc) * (1.0 - np.exp(-h / tau))
-        # rigid body: thrust/tilt acceleration, linear drag against the air, hover disturbance
-        if not self.on_ground:
-            self._drift = _ou_step(self._drift, np.array([par.DRIFT_ACC_XY, par.DRIFT_ACC_XY,
-                                                          par.DRIFT_ACC_Z]), par.DRIFT_TC, h, self.rng)
-        if self._wind_std.any():
-            self._gust = _ou_step(self._gust, self._wind_std, par.GUST_TC, h, self.rng)
-        k_drag = par.SIH_KDV / par.SIH_MASS
-        vdot = self._acc - k_drag * (self.velocity - self.wind) + self._drift
-        if self.on_ground and vdot[2] <= 0.0:
-            vdot[:] = 0.0
+        asp = self._acc_sp
+        for i in range(3):
+            asp[i] += min(dj, max(-dj, lim[i] - asp[i]))
+        # anti-windup: the integrator sees the error the capped P part stands for, minus PX4's
+        # tracking term (ARW_GAIN / P) * the acceleration the tilt/thrust and jerk limits cut off;
+        # the trim stays within the limits
+        arw = (par.ARW_GAIN_XY, par.ARW_GAIN_XY, par.ARW_GAIN_Z)
+        for i in range(3):
+            vi[i] += ki[i] * (err[i] - ((acc_des[i] - cap[i]) + arw[i] * (cap[i] - asp[i])) / kp[i]) * h
+        n = math.hypot(vi[0], vi[1])
+        if n > a_tilt:
+            vi[0], vi[1] = vi[0] * a_tilt / n, vi[1] * a_tilt / n
+        vi[2] = min(par.MPC_ACC_UP_MAX, max(-par.MPC_ACC_DOWN_MAX, vi[2]))
+        # attitude / thrust first-order lag
+        acc = self._acc
+        acc[0] += (asp[0] - acc[0]) * f_xy
+        acc[1] += (asp[1] - acc[1]) * f_xy
+        acc[2] += (asp[2] - acc[2]) * f_z
+        # disturbances: random hover disturbance (in the air), gusts on the mean wind
+        dr, gu = self._drift, self._gust
+        ground = self.on_ground
+        for i, std in ((0, par.DRIFT_ACC_XY), (1, par.DRIFT_ACC_XY), (2, par.DRIFT_ACC_Z)):
+            dr[i] = 0.0 if ground else a_dr * dr[i] + b_dr * std * nz[3 + i]
+            gu[i] = a_gu * gu[i] + b_gu * self._gust_std[i] * nz[6 + i]
+        # rigid body: thrust/tilt acceleration + linear drag against the air (SIH) + disturbance
+        k = par.SIH_KDV / par.SIH_MASS
+        w = self.wind_mean
+        vdot = [acc[i] - k * (vel[i] - w[i] - gu[i]) + dr[i] for i in range(3)]
+        if ground and acc[2] <= 0.0:  # landed: only thrust above hover lifts it off (not gusts)
+            vdot = [0.0, 0.0, 0.0]
         self._vdot = vdot
-        self.velocity = self.velocity + vdot * h
+        return tuple(vel[i] + vdot[i] * h for i in range(3))
 
 
-def _same(a, b) -> bool:
-    if a is None or b is None:
-        return a is None and b is None
-    return np.array_equal(a, b)
+def _latest(buf: deque, t: float) -> tuple:
+    """Latest entry of a time-ordered buffer stamped at or before time t (else the oldest)."""
+    out = buf[0]
+    for e in buf:
+        if e[0] <= t:
+            out = e
+        else:
+            break
+    return out
 
 
 # ---------------------------------------------------------------- characterisation
@@ -280,7 +389,7 @@ def step_response(axis: str, amplitude: float, duration: float, params: PX4Param
     idx = {"x": 0, "y": 1, "z": 2}[axis]
     par = params or PX4Params()
     if not drift:
-        par = replace(par, DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0)
+        par = replace(par, DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0, HOLD_DRIFT_XY=0.0, HOLD_DRIFT_Z=0.0)
     m = VehicleModel(par, position=(0.0, 0.0, altitude), seed=seed, wind_mps=wind_mps)
     m.advance(2.0)  # settle in hover
     t0 = m.time
@@ -310,3 +419,77 @@ def step_metrics(t: np.ndarray, v: np.ndarray, amplitude: float) -> dict[str, fl
 
     return {"dead_time": first(0.05), "t63": first(0.63), "t90": first(0.90),
             "overshoot": float(max(0.0, (y.max() - final) / final)), "final": s * final}
+
+
+def response_lag(axis: str, duration: float = 60.0, params: PX4Params | None = None, *,
+                 seed: int = 0, dt: float = 0.01, max_lag: float = 2.0) -> float:
+    """Lag (s) of the velocity behind a smooth random velocity command on ``axis`` ('x', 'y', 'z'):
+    the shift that maximises the correlation between command and response. The command is a
+    band-limited random signal (Ornstein-Uhlenbeck, 2 s correlation; std 1.5 m/s horizontally,
+    0.7 m/s vertically), like what a trajectory follower sends; hover disturbances off."""
+    idx = {"x": 0, "y": 1, "z": 2}[axis]
+    par = replace(params or PX4Params(), DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0, HOLD_DRIFT_XY=0.0,
+                  HOLD_DRIFT_Z=0.0)
+    rng = np.random.default_rng(seed)
+    m = VehicleModel(par, position=(0.0, 0.0, 100.0), seed=seed)
+    n = int(round(duration / dt))
+    a = np.exp(-dt / 2.0)
+    std = np.array([1.5, 1.5, 0.7])
+    noise = rng.standard_normal((n, 3)) * std * np.sqrt(1.0 - a * a)
+    cmd = np.zeros((n, 3))
+    c = np.zeros(3)
+    vel = np.empty(n)
+    for i in range(n):
+        c = a * c + noise[i]
+        cmd[i] = c
+        m.step(dt, velocity_sp=c)
+        vel[i] = m.velocity[idx]
+    u = cmd[:, idx]
+    lags = np.arange(int(round(max_lag / dt)) + 1)
+    corr = [np.corrcoef(u[: n - k], vel[k:])[0, 1] for k in lags]
+    return float(lags[int(np.argmax(corr))] * dt)
+
+
+#: PX4 SITL (SIH quad, default parameters, MAVSDK offboard velocity-NED steps) figures the default
+#: model is calibrated to: name -> (low, high, what it is)
+SITL_FIGURES: dict[str, tuple[float, float, str]] = {
+    "xy_dead_time": (0.3, 0.4, "s, horizontal 2 m/s step: first 5 % of the final value"),
+    "xy_t63": (0.8, 1.4, "s, to 63 % of the final value"),
+    "xy_t90": (1.7, 4.2, "s, to 90 % of the final value"),
+    "xy_overshoot": (0.0, 0.01, "fraction over the final value (none)"),
+    "xy_v_at_5s": (1.6, 1.8, "m/s after 5 s of the 2 m/s command (drag creep)"),
+    "z_dead_time": (0.15, 0.25, "s, vertical +-1 m/s step (0.2 s)"),
+    "z_t63": (0.3, 0.7, "s"),
+    "z_overshoot": (0.01, 0.06, "fraction"),
+    "lowdrag_t63": (0.7, 0.9, "s, SIH_KDV 0.2 horizontal 2 m/s step (0.8 s)"),
+    "lowdrag_t90": (1.05, 1.35, "s (1.2 s)"),
+    "lowdrag_overshoot": (0.02, 0.09, "fraction"),
+    "xy_lag": (0.5, 0.7, "s, velocity behind a smooth random command, horizontal"),
+    "z_lag": (0.25, 0.35, "s, same, vertical"),
+}
+
+
+def calibration_report(params: PX4Params | None = None) -> dict[str, float]:
+    """The model's own values of :data:`SITL_FIGURES` (the vertical ones are the worse of +-1 m/s)."""
+    par = params or PX4Params()
+    t, v = step_response("x", 2.0, 5.0, par)
+    h = step_metrics(t, v, 2.0)
+    zs = [step_metrics(*step_response("z", a, 3.0, par), a) for a in (1.0, -1.0)]
+    lo = step_metrics(*step_response("x", 2.0, 5.0, replace(par, SIH_KDV=0.2)), 2.0)
+    return {
+        "xy_dead_time": h["dead_time"], "xy_t63": h["t63"], "xy_t90": h["t90"],
+        "xy_overshoot": h["overshoot"], "xy_v_at_5s": float(np.interp(5.0, t, v)),
+        "z_dead_time": max(z["dead_time"] for z in zs), "z_t63": max(z["t63"] for z in zs),
+        "z_overshoot": min(z["overshoot"] for z in zs),
+        "lowdrag_t63": lo["t63"], "lowdrag_t90": lo["t90"], "lowdrag_overshoot": lo["overshoot"],
+        "xy_lag": float(np.median([response_lag("x", 30.0, par, seed=s) for s in range(3)])),
+        "z_lag": float(np.median([response_lag("z", 30.0, par, seed=s) for s in range(3)])),
+    }
+
+
+if __name__ == "__main__":  # python -m utm4d.vehicle_model: model vs. PX4 SITL figures
+    got = calibration_report()
+    print(f"{'figure':18s} {'model':>8s}   {'PX4 SITL':>13s}")
+    for key, (lo_, hi_, what) in SITL_FIGURES.items():
+        ok = "ok" if lo_ <= got[key] <= hi_ else "OUT"
+        print(f"{key:18s} {got[key]:8.3f}   {lo_:5.2f} .. {hi_:5.2f}  {ok:3s} {what}")
