@@ -1,0 +1,59 @@
+# shellcheck shell=bash
+# Shared by px4_sih_multi.sh and px4_gz_multi.sh (sourced, not run).
+#
+# Homes: one line per vehicle "instance port sysid lat lon alt", made by utm4d itself
+# (`utm4d sim --print-homes`): vehicle i stands on the ground under the first waypoint of the
+# i-th plan (through the plan's origin), sends MAVLink to UDP 14540+i with sysid i+1 -- exactly
+# what the mocked PX4 of `utm4d sim` does, so `utm4d fly` cannot tell them apart.
+
+UTM4D=${UTM4D:-utm4d}  # the utm4d command (e.g. UTM4D="python -m utm4d.cli")
+WORK=${WORK:-/tmp/utm4d-sitl}  # one working folder per instance below this
+PIDS=()
+
+die() {
+    echo "$(basename "$0"): error: $*" >&2
+    exit 2
+}
+
+# homes COUNT HOME PLANS... -> prints the home lines (PLANS may be empty: COUNT vehicles at HOME)
+homes() {
+    local count=$1 home=$2
+    shift 2
+    local args=(sim --print-homes)
+    if [ "$#" -gt 0 ]; then
+        args+=("$@")
+    else
+        args+=(--count "$count")
+    fi
+    if [ -n "$home" ]; then
+        args+=(--home "$home")
+    fi
+    # shellcheck disable=SC2086  # UTM4D may be a command with arguments
+    $UTM4D "${args[@]}"
+}
+
+check_build() {
+    local build=$1
+    [ -x "$build/bin/px4" ] || die "no PX4 SITL binary at $build/bin/px4 (build it: make px4_sitl)"
+    [ -d "$build/etc" ] || die "no $build/etc (a PX4 SITL build folder has bin/ and etc/)"
+}
+
+stop_all() {
+    trap - INT TERM EXIT
+    if [ "${#PIDS[@]}" -gt 0 ]; then
+        echo "stopping ${#PIDS[@]} PX4 instance(s)" >&2
+        kill "${PIDS[@]}" 2>/dev/null || true
+        wait "${PIDS[@]}" 2>/dev/null || true
+    fi
+}
+
+print_usage_hint() {
+    local n=$1
+    echo
+    echo "PX4 instances are starting (armable about 5 s after launch). Logs: $WORK/<instance>/px4.log"
+    local i
+    for ((i = 0; i < n; i++)); do
+        echo "  instance $i: sysid $((i + 1)), utm4d fly PLAN --connect udpin://0.0.0.0:$((14540 + i))"
+    done
+    echo "Ctrl-C stops them all."
+}
