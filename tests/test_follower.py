@@ -1,0 +1,150 @@
+"""Followers: the carrot speed law, caps, end behaviour, plan swaps, the factory."""
+
+import numpy as np
+import pytest
+
+from utm4d.follower import (DEFAULT_FOLLOWER, FOLLOWERS, CarrotFollower, Follower, cap_velocity,
+                            make_follower)
+from utm4d.plans import resample
+from utm4d.tracking import simulate
+
+STRAIGHT = np.array([[0, 0, 10, 0], [100, 0, 10, 37.5]], dtype=float)  # 2.667 m/s
+V_SCHED = 100 / 37.5
+
+
+def carrot(**kw):
+    return CarrotFollower(STRAIGHT, 4.0, 1.5, **kw)
+
+
+def test_speed_law_on_schedule_ahead_behind_capped():
+    # on schedule: at x = 2.667 t the carrot 1.5 m ahead is due 1.5 / 2.667 s later -> cruise speed
+    f = carrot()
+    v = f.command(10.0, np.array([V_SCHED * 10, 0, 10]), np.zeros(3))
+    assert np.linalg.norm(v) == pytest.approx(V_SCHED, rel=1e-6)
+    np.testing.assert_allclose(v / np.linalg.norm(v), [1, 0, 0], atol=1e-9)
+    assert f.time_error == pytest.approx(0.0, abs=1e-9)
+    # ahead of schedule by 0.3 s -> slower: 1.5 m in 1.5 / 2.667 + 0.3 s
+    f = carrot()
+    v = f.command(10.0, np.array([V_SCHED * 10.3, 0, 10]), np.zeros(3))
+    assert f.time_error == pytest.approx(0.3, abs=1e-9)
+    assert np.linalg.norm(v) == pytest.approx(1.5 / (1.5 / V_SCHED + 0.3), rel=1e-6)
+    assert np.linalg.norm(v) < V_SCHED
+    # behind by 0.1 s -> faster than the schedule, below the cap
+    f = carrot()
+    v = f.command(10.0, np.array([V_SCHED * 9.9, 0, 10]), np.zeros(3))
+    assert f.time_error == pytest.approx(-0.1, abs=1e-9)
+    assert V_SCHED < np.linalg.norm(v) < 4.0
+    assert np.linalg.norm(v) == pytest.approx(1.5 / (1.5 / V_SCHED - 0.1), rel=1e-6)
+    # far behind: the carrot's time has passed -> max speed; a little behind but needing > max: cap
+    for x in (V_SCHED * 5, V_SCHED * 9.6):
+        f = carrot()
+        v = f.command(10.0, np.array([x, 0, 10]), np.zeros(3))
+        assert np.linalg.norm(v) == pytest.approx(4.0, rel=1e-9)
+
+
+def test_command_points_at_the_carrot_when_off_the_path():
+    f = carrot()
+    v = f.command(10.0, np.array([V_SCHED * 10, 1.0, 10]), np.zeros(3))
+    assert f.space_error == pytest.approx(1.0, abs=1e-9)
+    d = np.array([1.5, -1.0, 0.0])
+    np.testing.assert_allclose(v / np.linalg.norm(v), d / np.linalg.norm(d), atol=1e-9)
+
+
+def test_cap_velocity_keeps_direction_and_vertical_limits():
+    v = cap_velocity(np.array([3.0, 0.0, 4.0]), 4.0, 5.0, 1.5)
+    assert np.linalg.norm(v) == pytest.approx(4.0)
+    np.testing.assert_allclose(v / np.linalg.norm(v), [0.6, 0, 0.8])
+    v = cap_velocity(np.array([3.0, 0.0, 4.0]), 4.0, 3.0, 1.5)  # then the climb limit
+    np.testing.assert_allclose(v, [2.25, 0, 3.0])
+    v = cap_velocity(np.array([1.0, 0.0, -3.0]), 4.0, 3.0, 1.5)
+    assert v[2] == pytest.approx(-1.5)
+    assert v[0] == pytest.approx(0.5)
+    v = np.array([1.0, 2.0, 0.5])
+    assert np.array_equal(cap_velocity(v, 4.0, 3.0, 1.5), v)
+
+
+@pytest.mark.parametrize("name", FOLLOWERS)
+def test_converges_onto_the_final_waypoint_and_holds(name):
+    log = simulate(STRAIGHT, 4.0, name, vehicle="ideal", settle=8.0)
+    end = log.t >= 37.5 + 6.0
+    assert end.any()
+    d = np.linalg.norm(log.pos[end] - STRAIGHT[-1, :3], axis=1)
+    assert d.max() < 0.05
+    assert np.linalg.norm(log.cmd[-1]) < 0.05
+
+
+@pytest.mark.parametrize("name", FOLLOWERS)
+def test_factory_and_protocol(name):
+    f = make_follower(name, STRAIGHT, 4.0)
+    assert isinstance(f, Follower)
+    v = f.command(0.0, STRAIGHT[0, :3], np.zeros(3))
+    assert v.shape == (3,) and np.all(np.isfinite(v))
+    assert 0 < np.linalg.norm(v) <= 4.0 + 1e-9
+    assert f.closest_index == 0 and f.s == pytest.approx(0.0)
+
+
+def test_factory_rejects_unknown_and_bad_values():
+    assert DEFAULT_FOLLOWER in FOLLOWERS
+    with pytest.raises(ValueError, match="unknown follower"):
+        make_follower("pid", STRAIGHT, 4.0)
+    with pytest.raises(ValueError):
+        make_follower("carrot", STRAIGHT, 4.0, lookahead=0)
+    with pytest.raises(ValueError):
+        make_follower("carrot", STRAIGHT, 0.0)
+
+
+def _fly_and_swap(name, new_wp, t_swap=15.0):
+    """Fly STRAIGHT with the PX4 model until t_swap, then command once with the old and once with a
+    copy swapped to ``new_wp``, from the same state."""
+    import copy
+
+    from utm4d.vehicle_model import VehicleModel
+
+    f = make_follower(name, STRAIGHT, 4.0)
+    m = VehicleModel(position=tuple(STRAIGHT[0, :3]), seed=3)
+    t = 0.0
+    while t < t_swap - 1e-9:
+        v = f.command(t, m.measured_position(), m.measured_velocity())
+        m.step(0.05, velocity_sp=v)
+        t += 0.05
+    g = copy.deepcopy(f)
+    p, vel = m.measured_position(), m.measured_velocity()
+    before = f.command(t, p, vel)
+    g.set_plan(new_wp)
+    after = g.command(t, p, vel)
+    return f, g, before, after
+
+
+@pytest.mark.parametrize("name", FOLLOWERS)
+def test_plan_swap_to_the_same_path_is_seamless(name):
+    # the same plan resampled to tau = 5 s (what the hub sends back): nothing should change
+    f, g, before, after = _fly_and_swap(name, resample(STRAIGHT, 5.0))
+    assert g.s == pytest.approx(f.s, abs=1e-6)  # re-anchored near the drone, not at the start
+    assert g.time_error == pytest.approx(f.time_error, abs=1e-6)
+    assert np.linalg.norm(after - before) < 0.05
+
+
+def test_plan_swap_to_a_revision_only_changes_what_the_schedule_needs():
+    # revision: the waypoint due at t = 20 s pushed 10 m aside; the drone is at ~40 m at t = 15 s
+    rev = resample(STRAIGHT, 5.0)
+    k = int(np.argmin(np.abs(rev[:, 3] - 20.0)))
+    rev[k, 1] += 10.0
+    for name in FOLLOWERS:
+        f, g, before, after = _fly_and_swap(name, rev)
+        assert abs(g.s - f.s) < 0.5
+        if g.s > 39.0:  # at the changed leg (constant is ~2.5 s late, still on the unchanged part)
+            assert after[1] > 0.3  # it turns towards the pushed waypoint (37 deg off the old track)
+        if name == "feedforward":
+            # reacts to the cross-track error of the position predicted 0.7 s ahead (1.2 m here)
+            assert np.linalg.norm(after - before) < 3.5
+            continue
+        # exactly what a follower started on the revision from this state commands
+        fresh = make_follower(name, rev, 4.0)
+        np.testing.assert_allclose(after, fresh.command(15.0, g._last_position, np.zeros(3)), atol=1e-9)
+        # the new leg needs 3.33 m/s at 37 deg: a change of ~2 m/s, not more
+        assert np.linalg.norm(after - before) < 2.5
+    # a revision that comes back near the old path later must not make the drone jump there
+    loop = np.array([[0, 0, 10, 0], [60, 0, 10, 22.5], [60, 5, 10, 24.4], [0, 5, 10, 46.9]])
+    f, g, before, after = _fly_and_swap("carrot", loop)
+    assert abs(g.s - f.s) < 0.5
+    assert np.linalg.norm(after - before) < 0.3

@@ -1,0 +1,274 @@
+"""Offline tracking: metrics on hand-made logs, the PX4-model goals, the constant-speed baseline,
+CSV and plots, the shipped flight plans, and ``utm4d track`` through the real CLI."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from utm4d.monitoring import detect_exhaustive
+from utm4d.plans import Traffic, load_plans, position_at, resample
+from utm4d.tracking import (FlightLog, format_metrics, metrics, plot_flight, read_log_csv, simulate,
+                            write_log_csv)
+
+ROOT = Path(__file__).resolve().parents[1]
+PLANS = ROOT / "flightplans"
+
+
+def plan(name):
+    return load_plans([PLANS / f"{name}.yaml"]).plans[0]
+
+
+def schedule_log(wp, delay=0.0, offset=(0.0, 0.0, 0.0), t_end=None):
+    """A drone exactly on the plan's path, ``delay`` s late, shifted by ``offset`` m."""
+    t = np.arange(wp[0, 3], (t_end or wp[-1, 3] + 3.0) + 1e-9, 0.05)
+    pos = position_at(wp, t - delay) + np.asarray(offset)
+    vel = np.gradient(pos, t, axis=0)
+    return FlightLog(t, pos, vel, vel.copy())
+
+
+# ------------------------------------------------------------------------------------------ metrics
+
+
+def test_metrics_on_schedule_late_and_offset():
+    wp = plan("turn_climb").waypoints
+    m = metrics(schedule_log(wp), wp)
+    assert m["space_error"]["max"] < 1e-9
+    assert m["time_error"]["max"] < 1e-6
+    for a in m["arrivals"][:-1]:
+        assert a["error"] == pytest.approx(0.0, abs=1e-6)
+    # the last arrival is counted 5 cm short of the final waypoint: 0.05 m / 2.7 m/s early
+    assert m["finish_time"] == pytest.approx(wp[-1, 3] - 0.05 / 2.7, abs=0.01)  # 20 Hz samples
+    # 1 s late and 0.25 m to the side (level plan): time error -1 s once moving, space 0.25 m
+    wp = plan("single").waypoints
+    m = metrics(schedule_log(wp, delay=1.0, offset=(0, 0.25, 0)), wp)
+    assert m["space_error"]["mean"] == pytest.approx(0.25, abs=1e-6)
+    assert m["time_error"]["max"] == pytest.approx(1.0, abs=1e-6)
+    assert m["time_error"]["mean"] == pytest.approx(1.0 - 0.5 / wp[-1, 3], abs=0.01)
+    for a in m["arrivals"][1:-1]:
+        assert a["error"] == pytest.approx(1.0, abs=1e-6)
+    text = format_metrics(m)
+    assert "Space Error (m)" in text and "Time Error (s)" in text and "finish time" in text
+
+
+def test_metrics_never_arrives():
+    wp = plan("single").waypoints
+    log = schedule_log(wp, t_end=20.0)  # the flight stops half-way
+    m = metrics(log, wp)
+    assert m["finish_time"] is None
+    assert m["arrivals"][-1]["error"] is None
+    assert "not reached" in format_metrics(m)
+
+
+# --------------------------------------------------------------------------- PX4-calibrated goals
+
+
+def test_carrot_meets_table1_time_error_on_px4_model():
+    p = plan("single")
+    m = metrics(simulate(p.waypoints, p.max_speed, "carrot"), p.waypoints)
+    assert m["time_error"]["mean"] <= 0.196  # the paper's Table 1
+    assert m["time_error"]["max"] <= 1.047
+    assert abs(m["finish_time"] - 37.5) < 0.3
+
+
+def test_feedforward_beats_carrot_in_space_and_time():
+    p = plan("single")
+    ff = metrics(simulate(p.waypoints, p.max_speed, "feedforward"), p.waypoints)
+    ca = metrics(simulate(p.waypoints, p.max_speed, "carrot"), p.waypoints)
+    # issue goal: half the real-PX4 carrot's 0.117 m; reached on this model: ~0.7x the model's carrot
+    assert ff["space_error"]["mean"] <= 0.75 * ca["space_error"]["mean"]
+    assert ff["space_error"]["mean"] <= 0.1
+    assert ff["space_error"]["max"] < ca["space_error"]["max"]
+    assert ff["time_error"]["mean"] < ca["time_error"]["mean"]
+    # once the start-up catch-up is over it keeps the schedule within a few hundredths of a second
+    assert ff["time_error_after_catch_up"]["mean"] <= 0.05
+    assert ff["catch_up_time"] < 10.0
+
+
+@pytest.mark.parametrize("vehicle,drag", [("ideal", None), ("px4", 0.2)])
+def test_feedforward_is_stable_on_faster_vehicles(vehicle, drag):
+    """The lag compensation must not make a vehicle faster than modelled oscillate."""
+    from dataclasses import replace
+
+    from utm4d.vehicle_model import PX4Params
+
+    p = plan("turn_climb")
+    par = replace(PX4Params(), SIH_KDV=drag) if drag is not None else None
+    m = metrics(simulate(p.waypoints, p.max_speed, "feedforward", vehicle=vehicle, params=par), p.waypoints)
+    assert m["time_error_after_catch_up"]["mean"] < 0.08
+    assert m["space_error"]["mean"] < 0.2  # an oscillating follower: 0.6 m and more
+    # it brakes for the lag it expects, so an instant vehicle creeps onto the final waypoint
+    assert abs(m["finish_time"] - p.waypoints[-1, 3]) < 1.5
+
+
+def test_constant_speed_accumulates_time_error_on_mixed_speeds_carrot_does_not():
+    p = plan("mixed_speed")
+    ca = metrics(simulate(p.waypoints, p.max_speed, "carrot"), p.waypoints)
+    co = metrics(simulate(p.waypoints, p.max_speed, "constant"), p.waypoints)
+    err_ca = np.array([a["error"] for a in ca["arrivals"][1:]])
+    err_co = np.array([a["error"] for a in co["arrivals"][1:]])
+    assert np.abs(err_ca).max() < 0.3
+    # mean speed 2.11 m/s: ~ 5 s early at the end of the slow 1.5 m/s segment (t = 20 s)
+    assert err_co[0] < -3.0
+    # then late after the fast 3.5 m/s one and still late at the end
+    assert err_co[1] > err_co[0] + 5.0 and err_co[-1] > 1.0
+    assert co["time_error"]["mean"] > 5 * ca["time_error"]["mean"]
+
+
+def test_ideal_vehicle_tracks_almost_perfectly():
+    p = plan("turn_climb")
+    m = metrics(simulate(p.waypoints, p.max_speed, "carrot", vehicle="ideal"), p.waypoints)
+    assert m["space_error"]["mean"] < 0.03  # only the corner, cut by the 1.5 m look-ahead
+    px4 = metrics(simulate(p.waypoints, p.max_speed, "carrot"), p.waypoints)
+    assert px4["space_error"]["mean"] > 3 * m["space_error"]["mean"]  # the lag is what costs
+
+
+def test_wind_and_noise_are_seeded_and_hurt():
+    p = plan("single")
+    a = simulate(p.waypoints, p.max_speed, "carrot", wind_mps=3.0, noise_m=0.3, seed=5)
+    b = simulate(p.waypoints, p.max_speed, "carrot", wind_mps=3.0, noise_m=0.3, seed=5)
+    np.testing.assert_array_equal(a.pos, b.pos)
+    calm = metrics(simulate(p.waypoints, p.max_speed, "carrot", seed=5), p.waypoints)
+    rough = metrics(a, p.waypoints)
+    assert rough["space_error"]["mean"] > 2 * calm["space_error"]["mean"]
+
+
+def test_plan_swap_in_simulation_follows_the_revision():
+    p = plan("uav0")
+    rev = p.waypoints.copy()
+    rev[2, :3] = [40, 9, 10]  # the resolved plan of the shipped scenario
+    log = simulate(p.waypoints, p.max_speed, "carrot", swap=(5.0, rev))
+    m = metrics(log, rev)
+    k = np.argmin(np.abs(log.t - 15.0))
+    assert log.pos[k, 1] > 8.0  # it went round uav1
+    assert m["space_error"]["mean"] < 0.3
+    assert abs(m["finish_time"] - 37.5) < 0.5
+
+
+# ------------------------------------------------------------------------------------- CSV, plots
+
+
+def test_csv_log_round_trip_and_rate(tmp_path):
+    p = plan("single")
+    log = simulate(p.waypoints, p.max_speed, "carrot", rate_hz=4.0, settle=1.0)  # slow follower
+    path = tmp_path / "sub" / "flight.csv"
+    write_log_csv(log, path)
+    assert path.read_text().splitlines()[0] == "t,x,y,z,vx,vy,vz,cmd_vx,cmd_vy,cmd_vz"
+    back = read_log_csv(path)
+    np.testing.assert_allclose(back.pos, log.pos, atol=1e-4)
+    assert np.diff(back.t).max() <= 0.1 + 1e-6  # at least 10 Hz whatever the follower rate
+    assert back.t[0] == 0.0
+    assert list(tmp_path.joinpath("sub").iterdir()) == [path]  # no temporary left behind
+
+
+def test_plot_flight_writes_four_pngs(tmp_path):
+    wp = plan("turn_climb").waypoints
+    files = plot_flight(schedule_log(wp, delay=0.5), wp, tmp_path, prefix="tc")
+    assert len(files) == 4
+    for f in files:
+        assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f.stat().st_size > 5000
+
+
+# ------------------------------------------------------------------------------------ shipped plans
+
+
+def test_shipped_plans_load_and_match_the_paper():
+    for name in ("single", "uav0", "uav1", "uav2", "turn_climb", "mixed_speed"):
+        p = plan(name)
+        assert p.max_speed == 4.0
+    for name in ("single", "uav0", "uav1"):
+        wp = plan(name).waypoints
+        assert np.linalg.norm(np.diff(wp[:, :3], axis=0), axis=1).sum() == pytest.approx(100.0)
+        assert wp[-1, 3] == 37.5
+    wp2 = plan("uav2").waypoints
+    assert wp2[-1, 3] == 45.0  # 7.5 s more, at the same 2.667 m/s
+    speeds = np.linalg.norm(np.diff(wp2[:, :3], axis=0), axis=1) / np.diff(wp2[:, 3])
+    np.testing.assert_allclose(speeds, 100 / 37.5)
+    assert len({plan(n).origin.model_dump_json() for n in ("uav0", "uav1", "uav2")}) == 1
+    mixed = plan("mixed_speed").waypoints
+    sp = np.linalg.norm(np.diff(mixed[:, :3], axis=0), axis=1) / np.diff(mixed[:, 3])
+    assert len(set(np.round(sp, 3))) == 3
+
+
+def test_shipped_uav_geometry():
+    """The three in-flight drones (delta 10 m, tau 5 s), as described in the files' headers."""
+    delta, tau = 10.0, 5.0
+    u0, u1, u2 = plan("uav0"), plan("uav1"), plan("uav2")
+    tr = Traffic.from_plans([u0, u1, u2], tau=tau)
+    pairs = detect_exhaustive(tr.points, tr.owner, delta, tau)
+    assert len(pairs) == 1
+    i, j = pairs[0]
+    assert {tr.ids[tr.owner[i]], tr.ids[tr.owner[j]]} == {"uav0", "uav1"}
+    assert tr.points[i, 3] == tr.points[j, 3] == 15.0
+    # uav0 (priority 0) pushed aside to delta from uav1 at t = 15 s
+    assert u1.priority > u0.priority
+    rev = resample(u0.waypoints, tau)  # what `utm4d resolve --delta 10 --tau 5` writes
+    k = int(np.flatnonzero(rev[:, 3] == 15.0)[0])
+    np.testing.assert_allclose(rev[k, :3], [40, 0, 10])
+    rev[k, :3] = [40, 9.001, 10]
+    res = u0.with_waypoints(rev)
+    tr = Traffic.from_plans([res, u1, u2], tau=tau)
+    assert len(detect_exhaustive(tr.points, tr.owner, delta, tau)) == 0
+    # uav0 passes (80, 0) at 30 s, uav2 at 37.5 s
+    np.testing.assert_allclose(position_at(res.waypoints, 30.0), [80, 0, 10])
+    np.testing.assert_allclose(position_at(u2.waypoints, 37.5), [80, 0, 10])
+    # running late: a 4 s delay of the resolved uav0 meets uav2 below delta
+    late = res.with_waypoints(res.waypoints + [0, 0, 0, 4.0])
+    tr = Traffic.from_plans([late, u2], tau=tau)
+    assert len(detect_exhaustive(tr.points, tr.owner, delta, tau)) > 0
+    # and flown: constant 2.667 m/s (Fig. 16) goes below delta, the 4D followers do not
+    for fol, kw, below in (("constant", {"cruise_speed": 100 / 37.5}, True), ("carrot", {}, False),
+                           ("feedforward", {}, False)):
+        log = simulate(res.waypoints, res.max_speed, fol, **kw)
+        d = np.linalg.norm(log.pos - position_at(u2.waypoints, log.t), axis=1)
+        assert (d.min() < delta) == below, (fol, d.min())
+
+
+# ------------------------------------------------------------------------------------------- CLI
+
+
+def run_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "utm4d.cli", "track", *map(str, args)],
+                          capture_output=True, text=True, timeout=120, cwd=cwd or ROOT)
+
+
+def test_cli_track_json_log_and_plot(tmp_path):
+    csv = tmp_path / "log.csv"
+    r = run_cli(PLANS / "turn_climb.yaml", "--follower", "carrot", "--json", "--log", csv,
+                "--plot", tmp_path / "png", "--wind", "1", "--seed", "3")
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout)
+    assert m["plan"] == "turn_climb" and m["follower"] == "carrot" and m["wind_mps"] == 1.0
+    assert set(m["space_error"]) == {"min", "mean", "max", "std", "var"}
+    assert 0 < m["space_error"]["mean"] < 0.5 and m["time_error"]["max"] < 1.047
+    assert [a["index"] for a in m["arrivals"]] == [0, 1, 2, 3]
+    assert abs(m["finish_time"] - 37.638) < 0.5
+    assert read_log_csv(csv).t.shape[0] > 700
+    assert len(list((tmp_path / "png").glob("turn_climb_*.png"))) == 4
+
+
+def test_cli_track_text_default_follower():
+    from utm4d.follower import DEFAULT_FOLLOWER
+
+    r = run_cli(PLANS / "single.yaml", "--vehicle", "ideal")
+    assert r.returncode == 0, r.stderr
+    assert f"follower {DEFAULT_FOLLOWER}" in r.stdout
+    assert "Time Error (s)" in r.stdout and "finish time" in r.stdout
+
+
+def test_cli_track_bad_input_exit_2_nothing_written(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("id: fast\nmax_speed: 2\nwaypoints:\n  - [0, 0, 10, 0]\n  - [100, 0, 10, 10]\n")
+    csv = tmp_path / "out.csv"
+    r = run_cli(bad, "--log", csv)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "bad.yaml" in lines[0] and "plan fast" in lines[0] and "waypoints[1]" in lines[0]
+    assert not csv.exists()
+    r = run_cli(PLANS / "single.yaml", "--lookahead", "-1")
+    assert r.returncode == 2 and "--lookahead" in r.stderr
+    r = run_cli(PLANS / "single.yaml", "--follower", "pid")
+    assert r.returncode == 2

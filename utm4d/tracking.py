@@ -1,0 +1,357 @@
+"""Offline tracking (paper section 4.2, Table 1, Fig. 13): fly a plan with a follower and the
+PX4-like vehicle model, measure space and time errors, write CSV logs and plots.
+
+``FlightLog`` is the common record (also built by ``utm4d fly`` from MAVSDK telemetry): arrays on
+the plan's clock (s) in the plan's local ENU frame (m, m/s). ``metrics`` works on any FlightLog.
+
+The README table of all followers on all shipped plans is made by::
+
+    python -m utm4d.tracking --table [PLANS ...]        (default: flightplans/)
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .follower import DEFAULT_FOLLOWER, FOLLOWERS, make_follower
+from .generator import CurveTracker, ReferenceCurve, densify
+
+ARRIVAL_TOLERANCE = 0.05  # m of arc length short of the final waypoint that counts as arrived
+SETTLE_TIME = 5.0  # s flown after the last waypoint time (to see the finish and the hold)
+LOG_MAX_DT = 0.1  # s, the log is at least 10 Hz whatever the follower rate
+MAX_OVERTIME = 60.0  # s, extra flight allowed past the settle time for a drone not yet arrived
+CATCH_UP_TOLERANCE = 0.05  # s, "on schedule" for the end of the start-up catch-up
+STARTUP_WINDOW = 2.0  # s, a start-up catch-up is a lateness that begins this soon after t0
+
+
+@dataclass
+class FlightLog:
+    """A flight: ``t`` (N,) s on the plan's clock, ``pos``/``vel`` (N, 3) ENU m, m/s (true state in
+    the simulator, the autopilot's estimate in flight), ``cmd`` (N, 3) velocity command ENU m/s."""
+
+    t: np.ndarray
+    pos: np.ndarray
+    vel: np.ndarray
+    cmd: np.ndarray
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_rows(cls, rows: Sequence[Sequence[float]], **meta: Any) -> "FlightLog":
+        """From rows ``t, x, y, z, vx, vy, vz, cmd_vx, cmd_vy, cmd_vz`` (the CSV layout)."""
+        a = np.asarray(rows, dtype=float).reshape(-1, 10)
+        return cls(a[:, 0].copy(), a[:, 1:4].copy(), a[:, 4:7].copy(), a[:, 7:10].copy(), dict(meta))
+
+    def rows(self) -> np.ndarray:
+        return np.column_stack([self.t, self.pos, self.vel, self.cmd])
+
+
+def simulate(waypoints: np.ndarray, max_speed: float, follower: str = DEFAULT_FOLLOWER,
+             lookahead: float | None = None, rate_hz: float = 20.0, wind_mps: float = 0.0,
+             noise_m: float = 0.0, vehicle: str = "px4", seed: int = 0, settle: float = SETTLE_TIME,
+             swap: tuple[float, np.ndarray] | None = None, params: Any = None,
+             **follower_kw: Any) -> FlightLog:
+    """Fly ``waypoints`` (n, 4) ENU m / s offline from rest at the first waypoint.
+
+    The follower runs every 1/rate_hz s on the vehicle's *measured* state (GNSS noise included);
+    the log keeps the true state. ``vehicle``: "px4" (the PX4-calibrated model) or "ideal" (the
+    velocity follows the command instantly). ``swap``: (time s, new waypoints) to exercise a
+    mid-flight plan revision. ``params``: a ``vehicle_model.PX4Params`` (default: PX4's defaults).
+    """
+    from .vehicle_model import VehicleModel
+
+    if vehicle not in ("px4", "ideal"):
+        raise ValueError(f"unknown vehicle {vehicle!r} (px4 or ideal)")
+    if rate_hz <= 0:
+        raise ValueError("rate_hz must be positive")
+    wp = np.asarray(waypoints, dtype=float)
+    kw = dict(follower_kw)
+    if follower == "feedforward":
+        kw.setdefault("rate_hz", rate_hz)
+    f = make_follower(follower, wp, max_speed, lookahead, **kw)
+    model = VehicleModel(params, position=tuple(wp[0, :3]), wind_mps=wind_mps, noise_m=noise_m, seed=seed,
+                         ideal=(vehicle == "ideal"))
+    t0, t1 = float(wp[0, 3]), float(wp[-1, 3]) + settle
+    period = 1.0 / rate_hz
+    sub = max(1, int(math.ceil(period / LOG_MAX_DT - 1e-9)))
+    h = period / sub
+    n_steps = int(math.ceil((t1 - t0) / period - 1e-9))
+    n_extra = int(math.ceil(MAX_OVERTIME / period))  # a late drone gets up to MAX_OVERTIME s more
+    n = (n_steps + n_extra) * sub + 1
+    t_log = np.empty(n)
+    pos = np.empty((n, 3))
+    vel = np.empty((n, 3))
+    cmd = np.empty((n, 3))
+    t = t0
+    k = 0
+    swapped = swap is None
+    v_cmd = np.zeros(3)
+    truth = CurveTracker(f.curve, window=1.5)  # along-track progress of the true position
+    truth.anchor(model.position, 0.0, min(f.curve.length, 4.5))
+    s_done = f.curve.length - ARRIVAL_TOLERANCE
+    for step in range(n_steps + n_extra):
+        if step >= n_steps and truth.s >= s_done:  # overtime only until the drone has arrived
+            break
+        if not swapped and t >= swap[0] - 1e-9:
+            f.set_plan(swap[1])
+            swapped = True
+            truth = CurveTracker(f.curve, window=1.5)
+            truth.anchor(model.position, 0.0, f.curve.length)
+            s_done = f.curve.length - ARRIVAL_TOLERANCE
+        v_cmd = np.asarray(f.command(t, model.measured_position(), model.measured_velocity()), float)
+        for _ in range(sub):
+            t_log[k], pos[k], vel[k], cmd[k] = t, model.position, model.velocity, v_cmd
+            k += 1
+            model.step(h, velocity_sp=v_cmd)
+            t = t0 + model.time  # the model's clock starts at 0
+        truth.update(model.position)
+    t_log[k], pos[k], vel[k], cmd[k] = t, model.position, model.velocity, v_cmd
+    k += 1
+    t_log, pos, vel, cmd = t_log[:k], pos[:k], vel[:k], cmd[:k]
+    meta = {"follower": follower, "lookahead": f.lookahead, "rate_hz": rate_hz, "wind_mps": wind_mps,
+            "noise_m": noise_m, "vehicle": vehicle, "seed": seed, "max_speed": max_speed}
+    return FlightLog(t_log, pos, vel, cmd, meta)
+
+
+def track_curve(log: FlightLog, curve: ReferenceCurve, window: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """Closest-point arc length s (m) and normal distance (m) of every log sample, with the same
+    windowed monotone search as the followers (so self-crossing paths are measured on the right
+    pass). Sequential by nature; this is post-processing, not the monitoring hot path."""
+    tr = CurveTracker(curve, window=window)
+    tr.anchor(log.pos[0], 0.0, min(curve.length, 3.0 * window))
+    s = np.empty(log.t.shape[0])
+    d = np.empty(log.t.shape[0])
+    for i, p in enumerate(log.pos):
+        s[i] = tr.update(p)
+        d[i] = tr.distance
+    return s, d
+
+
+def _stats(x: np.ndarray) -> dict[str, float]:
+    a = np.abs(x)
+    if a.size == 0:  # None, not NaN: the JSON output must stay valid JSON
+        return {k: None for k in ("min", "mean", "max", "std", "var")}
+    return {"min": float(a.min()), "mean": float(a.mean()), "max": float(a.max()),
+            "std": float(a.std()), "var": float(a.var())}
+
+
+def metrics(log: FlightLog, waypoints: np.ndarray, *, smooth: bool = False,
+            curve: ReferenceCurve | None = None) -> dict[str, Any]:
+    """Table-1 statistics over the plan's duration (t0 ... last waypoint time):
+
+    * space error: normal distance (m) to the dense reference curve;
+    * time error: scheduled time of the closest reference point minus now (s; negative = behind);
+    each as min/mean/max/std/var of the absolute values; plus, per waypoint, the arrival time (the
+    closest point passes the waypoint; for the final one, comes within ARRIVAL_TOLERANCE m of it)
+    and its error (actual - scheduled, s; positive = late), and the finish time (s).
+    """
+    wp = np.asarray(waypoints, dtype=float)
+    c = curve if curve is not None else densify(wp, smooth=smooth)
+    s, dist = track_curve(log, c)
+    t = log.t
+    t_sched = np.array([c.scheduled_time(si, ti) for si, ti in zip(s, t)])
+    terr = t_sched - t
+    inside = (t >= c.t0 - 1e-9) & (t <= c.t_end + 1e-9)
+    wps = c.waypoint_s.copy()
+    wps[-1] = max(wps[-1] - ARRIVAL_TOLERANCE, 0.0)
+    arrivals = []
+    smax = np.maximum.accumulate(s)
+    for k, target in enumerate(wps):
+        i = int(np.searchsorted(smax, target - 1e-9, side="left"))
+        if k == 0:
+            ta = float(t[0])
+        elif i >= s.shape[0]:
+            ta = float("nan")
+        elif i == 0:
+            ta = float(t[0])
+        else:
+            s0, s1 = smax[i - 1], smax[i]
+            frac = (target - s0) / (s1 - s0) if s1 > s0 else 1.0
+            ta = float(t[i - 1] + frac * (t[i] - t[i - 1]))
+        sched = float(wp[k, 3])
+        arrivals.append({"index": k, "scheduled": sched, "actual": ta,
+                         "error": ta - sched if math.isfinite(ta) else None})
+    finish = arrivals[-1]["actual"]
+    # start-up catch-up: from rest the drone is behind until it first reaches the schedule; that part
+    # is bounded by the vehicle's response and the speed cap, not by the follower
+    behind = np.flatnonzero(inside & (terr < -CATCH_UP_TOLERANCE))
+    if behind.size == 0 or t[behind[0]] > c.t0 + STARTUP_WINDOW:  # not behind right from the start
+        catch_up = float(c.t0)
+    else:
+        later = np.flatnonzero((np.arange(t.shape[0]) > behind[0]) & (terr >= -CATCH_UP_TOLERANCE))
+        catch_up = float(t[later[0]]) if later.size else None
+    after = inside & (t >= catch_up) if catch_up is not None else np.zeros_like(inside)
+    return {
+        "space_error": _stats(dist[inside]),
+        "time_error": _stats(terr[inside]),
+        "catch_up_time": catch_up,
+        "space_error_after_catch_up": _stats(dist[after]),
+        "time_error_after_catch_up": _stats(terr[after]),
+        "arrivals": arrivals,
+        "finish_time": finish if math.isfinite(finish) else None,
+        "scheduled_finish": float(wp[-1, 3]),
+        "samples": int(inside.sum()),
+        "length_m": c.length,
+        **{k: v for k, v in log.meta.items()},
+    }
+
+
+def format_metrics(m: dict[str, Any]) -> str:
+    """Human-readable Table 1 plus the arrival errors and the finish time."""
+    lines = [f"{'':16}{'Min':>8}{'Mean':>8}{'Max':>8}{'Std':>8}{'Var':>8}"]
+    for key, label in (("space_error", "Space Error (m)"), ("time_error", "Time Error (s)")):
+        st = m[key]
+        lines.append(f"{label:16}" + "".join(f"{st[k]:8.3f}" for k in ("min", "mean", "max", "std", "var")))
+    cu = m.get("catch_up_time")
+    if cu is not None:
+        st_s, st_t = m["space_error_after_catch_up"], m["time_error_after_catch_up"]
+        lines.append(f"after the start-up catch-up (on schedule from t = {cu:.2f} s): space mean "
+                     f"{st_s['mean']:.3f} / max {st_s['max']:.3f} m, time mean {st_t['mean']:.3f} / max "
+                     f"{st_t['max']:.3f} s")
+    lines.append("")
+    lines.append("waypoint  scheduled (s)  arrival (s)  error (s)")
+    for a in m["arrivals"]:
+        act = f"{a['actual']:11.2f}" if a["error"] is not None else f"{'never':>11}"
+        err = f"{a['error']:+9.2f}" if a["error"] is not None else f"{'-':>9}"
+        lines.append(f"{a['index']:8d}  {a['scheduled']:13.2f}  {act}  {err}")
+    fin = m["finish_time"]
+    lines.append(f"finish time {fin:.2f} s (scheduled {m['scheduled_finish']:.2f} s)" if fin is not None
+                 else f"finish: not reached (scheduled {m['scheduled_finish']:.2f} s)")
+    return "\n".join(lines)
+
+
+def write_log_csv(log: FlightLog, path: str | os.PathLike) -> None:
+    """CSV ``t,x,y,z,vx,vy,vz,cmd_vx,cmd_vy,cmd_vz`` (plan clock s, ENU m, m/s), written atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write("t,x,y,z,vx,vy,vz,cmd_vx,cmd_vy,cmd_vz\n")
+            np.savetxt(fh, log.rows(), fmt="%.4f", delimiter=",")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def read_log_csv(path: str | os.PathLike) -> FlightLog:
+    """Inverse of :func:`write_log_csv`."""
+    a = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return FlightLog.from_rows(a)
+
+
+def plot_flight(log: FlightLog, waypoints: np.ndarray, out_dir: str | os.PathLike, *,
+                smooth: bool = False, prefix: str = "track") -> list[Path]:
+    """PNGs like the paper's Fig. 13: (a) 3D path, (b) commanded and actual speed, (c) normal
+    distance, (d) time difference. Returns the files written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    wp = np.asarray(waypoints, dtype=float)
+    c = densify(wp, smooth=smooth)
+    s, dist = track_curve(log, c)
+    terr = np.array([c.scheduled_time(si, ti) for si, ti in zip(s, log.t)]) - log.t
+    terr[log.t > c.t_end + 1e-9] = np.nan  # the time difference means nothing after the plan
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+
+    fig = plt.figure(figsize=(7, 5))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot(*c.points.T, "-", lw=1, label="reference")
+    ax.plot(*log.pos.T, "-", lw=1, label="flown")
+    ax.scatter(*wp[:, :3].T, color="k", s=12, label="waypoints")
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    ax.set_zlabel("z up (m)")
+    ax.legend()
+    ax.set_title("(a) 3D path")
+    files.append(out / f"{prefix}_path3d.png")
+    fig.savefig(files[-1], dpi=110)
+    plt.close(fig)
+
+    for name, title, ylabel, series in (
+        ("speed", "(b) commanded and actual speed", "speed (m/s)",
+         [(np.linalg.norm(log.cmd, axis=1), "commanded"), (np.linalg.norm(log.vel, axis=1), "actual")]),
+        ("distance", "(c) normal distance to the reference", "distance (m)", [(dist, "normal distance")]),
+        ("time", "(d) time difference (scheduled - now; < 0 behind)", "time (s)", [(terr, "time difference")]),
+    ):
+        fig, ax = plt.subplots(figsize=(7, 3.2))
+        for y, label in series:
+            ax.plot(log.t, y, lw=1, label=label)
+        ax.axvline(c.t_end, color="grey", ls=":", lw=1)
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        files.append(out / f"{prefix}_{name}.png")
+        fig.savefig(files[-1], dpi=110)
+        plt.close(fig)
+    return files
+
+
+# ---------------------------------------------------------------------------------------------- table
+
+TABLE_CONDITIONS = (("calm", 0.0, 0.0), ("wind 3 m/s", 3.0, 0.0), ("noise 0.3 m", 0.0, 0.3),
+                    ("wind 3 + noise 0.3", 3.0, 0.3))
+
+
+def table(paths: Sequence[str], seed: int = 0) -> str:
+    """Markdown table: every follower x every plan x (calm, wind, noise, both), PX4 model, 20 Hz.
+    Each file is loaded on its own; multi-plan scenario files (hub/resolve inputs) are skipped."""
+    from .plans import _expand, load_plans
+
+    plans = []
+    for path in _expand(paths):
+        sc_file = load_plans([path])
+        if len(sc_file.plans) == 1:
+            plans.append(sc_file.plans[0])
+    head = ("| plan | follower | condition | space mean (m) | space max (m) | time mean (s) "
+            "| time max (s) | finish (s) / scheduled |")
+    lines = [head, "|" + "---|" * 8]
+    for plan in plans:
+        for fol in FOLLOWERS:
+            for label, wind, noise in TABLE_CONDITIONS:
+                log = simulate(plan.waypoints, plan.max_speed, fol, wind_mps=wind, noise_m=noise, seed=seed)
+                m = metrics(log, plan.waypoints)
+                fin = f"{m['finish_time']:.2f}" if m["finish_time"] is not None else "never"
+                lines.append(
+                    f"| {plan.id} | {fol} | {label} | {m['space_error']['mean']:.3f} | "
+                    f"{m['space_error']['max']:.3f} | {m['time_error']['mean']:.3f} | "
+                    f"{m['time_error']['max']:.3f} | {fin} / {m['scheduled_finish']:.2f} |")
+    return "\n".join(lines)
+
+
+def _main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m utm4d.tracking", description=__doc__.splitlines()[0])
+    ap.add_argument("--table", action="store_true", help="markdown table of all followers on the plans")
+    ap.add_argument("plans", nargs="*", default=["flightplans"])
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    if not args.table:
+        ap.error("nothing to do (use --table; single flights: utm4d track PLAN)")
+    from .plans import PlanError
+
+    try:
+        print(table(args.plans, args.seed))
+    except PlanError as e:
+        print(f"utm4d: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(_main())
