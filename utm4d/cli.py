@@ -82,31 +82,284 @@ def _add_monitoring_options(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_detect(args: argparse.Namespace) -> int:
-    raise NotImplementedError("detect")
+    """``utm4d detect PLANS...``: report conflicts; exit 0 whether or not any are found, 2 on bad input.
+
+    Plans are resampled to tau first. With ``--json`` stdout is one object
+    ``{"conflicts": [...], "stats": {...}}``. Modes ``waypoint`` (4D grid) and ``exhaustive``
+    (all pairs, identical result): one entry per conflicting waypoint pair ``{"a": id, "ia": int,
+    "b": id, "ib": int, "ta": s, "tb": s, "distance": m}`` (ia/ib index the resampled waypoints).
+    Mode ``continuous``: one entry per loss of separation of the interpolated plans ``{"a": id,
+    "b": id, "t_start": s, "t_min": s, "t_end": s, "distance": m (minimum), "ia": int, "ib": int}``
+    (ia/ib: the resampled waypoints starting the segments where the minimum occurs).
+    """
+    from .monitoring import detect
+    from .plans import Traffic
+
+    scenario = load(args.plans)
+    delta, tau, cell = monitoring_params(args, scenario)
+    traffic = Traffic.from_plans(scenario.plans, tau)
+    try:
+        result = detect(traffic, delta, tau, cell, args.mode)
+    except ValueError as e:
+        where = ("--cell: " if args.cell is not None else "params.cell: ") if "cell" in str(e) else ""
+        raise UsageError(f"{where}{e}") from None
+    records = result.records(traffic)
+    if args.json:
+        print_json({"conflicts": records, "stats": result.stats})
+        return EXIT_OK
+    st = result.stats
+    if args.mode == "continuous":
+        head = ("a", "b", "t_start_s", "t_min_s", "t_end_s", "min_dist_m")
+        rows = [(r["a"], r["b"], f"{r['t_start']:.2f}", f"{r['t_min']:.2f}", f"{r['t_end']:.2f}",
+                 f"{r['distance']:.2f}") for r in records]
+        what = "losses of separation"
+    else:
+        head = ("a", "ia", "b", "ib", "ta_s", "tb_s", "dist_m")
+        rows = [(r["a"], str(r["ia"]), r["b"], str(r["ib"]), f"{r['ta']:.2f}", f"{r['tb']:.2f}",
+                 f"{r['distance']:.2f}") for r in records]
+        what = "conflicting waypoint pairs"
+    if rows:
+        widths = [max(len(h), *(len(r[k]) for r in rows)) for k, h in enumerate(head)]
+        print("  ".join(h.ljust(w) for h, w in zip(head, widths)).rstrip())
+        for r in rows:
+            print("  ".join(v.ljust(w) for v, w in zip(r, widths)).rstrip())
+    cell_txt = "x".join(f"{c:g}" for c in st["cell"])
+    print(
+        f"{st['n_conflicts']} {what} between {st['n_plan_pairs']} plan pairs; {st['n_plans']} plans, "
+        f"{st['n_points']} waypoints, mode {st['mode']}, delta {delta:g} m, tau {tau:g} s, "
+        f"cell {cell_txt} m, {st['seconds'] * 1e3:.1f} ms"
+    )
+    return EXIT_OK
 
 
 def cmd_resolve(args: argparse.Namespace) -> int:
-    raise NotImplementedError("resolve")
+    """Resolve conflicts and write ``OUT_DIR/<id>.yaml`` for every plan (resampled to tau, revised).
+
+    Prints ``{"iterations", "remaining_conflicts", "mean_deviation", "seconds", "unresolved"}``
+    (``--json``: exactly that object). All input is validated before anything is written. Exit 0
+    when no conflicts are left, 1 when some are (the plans are written all the same), 2 bad input.
+    """
+    import time
+    from pathlib import Path
+
+    from . import deconfliction as dc
+    from . import monitoring
+    from .plans import Traffic, write_plans
+
+    scenario = load(args.plans)
+    delta, tau, cell = monitoring_params(args, scenario)
+    margin = float(scenario.params.margin or 0.0)
+    if args.max_iterations < 0:
+        raise UsageError(f"--max-iterations must be >= 0, got {args.max_iterations}")
+    out_dir = Path(args.out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UsageError(f"{out_dir}: -o OUT_DIR exists and is not a directory")
+    traffic = Traffic.from_plans(scenario.plans, tau)
+    try:  # the same cell checks as detect: below delta (+ margin) or tau * v_max is refused
+        monitoring.cell_size(delta + margin, tau, traffic.max_speed, cell)
+    except ValueError as e:
+        raise UsageError(f"--cell: {e}") from None
+    detector = monitoring.detect_exhaustive if args.mode == "exhaustive" else None
+    t0 = time.perf_counter()
+    if args.method == "timeshift":
+        if args.mode == "continuous":
+            raise UsageError("--mode continuous is only available with --method geometric")
+        res = dc.resolve_timeshift(traffic, delta + margin, tau, cell, args.max_iterations, detector)
+    elif args.mode == "continuous":
+        res = dc.resolve_continuous(
+            traffic, delta, tau, cell, args.direction, args.max_iterations, margin=margin
+        )
+    else:
+        res = dc.resolve_geometric(
+            traffic, delta, tau, cell, args.direction, args.max_iterations, detector, margin=margin
+        )
+    seconds = time.perf_counter() - t0
+    revised = res.revised(traffic)
+    plans = [p.with_waypoints(revised.plan_points(k)) for k, p in enumerate(scenario.plans)]
+    try:
+        write_plans(plans, out_dir)
+    except OSError as e:
+        return fail(f"{out_dir}: cannot write plans: {e.strerror or e}", EXIT_FAIL)
+    summary = {
+        "iterations": int(res.iterations),
+        "remaining_conflicts": int(res.remaining.shape[0]),
+        "mean_deviation": dc.mean_deviation(traffic, res),
+        "seconds": seconds,
+        "unresolved": [u.as_dict() for u in res.unresolved],
+    }
+    if args.json:
+        print_json(summary)
+    else:
+        how = args.method + (f", {args.direction}" if args.method == "geometric" else "")
+        print(
+            f"{len(plans)} plans, {res.initial_conflicts} conflicting waypoint pairs "
+            f"(delta {delta:g} m, tau {tau:g} s, {args.mode}); resolved by {how} in "
+            f"{summary['iterations']} iterations, {summary['seconds']:.3f} s"
+        )
+        print(
+            f"remaining conflicts: {summary['remaining_conflicts']}, "
+            f"mean deviation: {summary['mean_deviation']:.3f} m; wrote {len(plans)} plans to {out_dir}/"
+        )
+        for u in res.unresolved:
+            where = f"{u.plan}[{u.index}]" + (f" / {u.other}[{u.other_index}]" if u.other else "")
+            print(f"  unresolved: {where}: {u.reason} ({u.count} pairs)")
+    return EXIT_OK if summary["remaining_conflicts"] == 0 else EXIT_FAIL
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    raise NotImplementedError("bench")
+    """Run one benchmark battery: a table (or ``--json``) on stdout; ``--plot DIR`` writes JSON + PNGs."""
+    from . import bench
+
+    for name in ("timeshift_budget", "exhaustive_budget"):
+        v = getattr(args, name)
+        if v is not None and not v > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive")
+    if args.max_uavs is not None and args.max_uavs < 1:
+        raise UsageError("--max-uavs must be >= 1")
+    try:
+        cfg = bench.make_config(
+            args.battery,
+            repeat=args.repeat,
+            seed=args.seed,
+            quick=args.quick,
+            max_uavs=args.max_uavs,
+            timeshift_budget=args.timeshift_budget,
+            exhaustive_budget=args.exhaustive_budget,
+        )
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    result = bench.run_battery(cfg)
+    if args.plot:
+        bench.write_plots(result, args.plot)
+    if args.json:
+        print_json(result)
+    else:
+        print(bench.format_table(result))
+    return EXIT_OK
 
 
 def cmd_track(args: argparse.Namespace) -> int:
-    raise NotImplementedError("track")
+    from . import tracking
+
+    if args.lookahead is not None and not args.lookahead > 0:
+        raise UsageError(f"--lookahead: must be positive, got {args.lookahead:g}")
+    if not args.rate > 0:
+        raise UsageError(f"--rate: must be positive, got {args.rate:g}")
+    if not args.wind >= 0 or not args.noise >= 0:
+        raise UsageError("--wind and --noise must be >= 0")
+    plans = load([args.plan]).plans
+    if len(plans) != 1:
+        raise UsageError(f"{args.plan}: holds {len(plans)} plans; track flies one plan file")
+    plan = plans[0]
+    log = tracking.simulate(plan.waypoints, plan.max_speed, args.follower, lookahead=args.lookahead,
+                            rate_hz=args.rate, wind_mps=args.wind, noise_m=args.noise,
+                            vehicle=args.vehicle, seed=args.seed, smooth=args.smooth)
+    m = tracking.metrics(log, plan.waypoints, smooth=args.smooth)
+    m = {"plan": plan.id, **m}
+    if args.log:
+        tracking.write_log_csv(log, args.log)
+    if args.plot:
+        tracking.plot_flight(log, plan.waypoints, args.plot, smooth=args.smooth, prefix=plan.id)
+    if args.json:
+        print_json(m)
+    else:
+        print(f"plan {plan.id}: follower {m['follower']} (look-ahead {m['lookahead']:g} m, "
+              f"{m['rate_hz']:g} Hz), vehicle {m['vehicle']}, wind {m['wind_mps']:g} m/s, "
+              f"noise {m['noise_m']:g} m, seed {m['seed']}")
+        print(tracking.format_metrics(m))
+    return EXIT_OK
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    raise NotImplementedError("sim")
+    """Mocked PX4 quadrotors over MAVLink/UDP (``utm4d.mock_vehicle``) until Ctrl-C."""
+    from . import mock_vehicle
+
+    plans = load(args.plans).plans if args.plans else []
+    try:
+        return mock_vehicle.cli_sim(args, plans)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 def cmd_fly(args: argparse.Namespace) -> int:
-    raise NotImplementedError("fly")
+    """One plan through MAVSDK offboard control (``utm4d.flight``); exit 3 if no vehicle."""
+    from . import flight
+
+    plans = load([args.plan]).plans
+    if len(plans) != 1:
+        raise UsageError(f"{args.plan}: holds {len(plans)} plans; fly flies one plan file")
+    try:
+        return flight.cli_fly(args, plans[0])
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    raise NotImplementedError("serve")
+    """The UTM hub (``utm4d.hub``): drone link, monitoring every tau, read API, journal."""
+    import asyncio
+    import logging
+
+    from . import hub as hubmod
+
+    if args.add_drone:
+        try:
+            for drone_id in args.add_drone:
+                token = hubmod.add_drone(args.tokens, drone_id)
+                print(f"{drone_id}: {token}")
+        except ValueError as e:
+            return fail(str(e))
+        print(f"tokens in {args.tokens} (mode 0600); give each drone its token (--token or UTM4D_TOKEN)",
+              file=sys.stderr)
+        return EXIT_OK
+    delta = args.delta if args.delta is not None else DEFAULT_DELTA
+    tau = args.tau if args.tau is not None else DEFAULT_TAU
+    if args.margin is None:
+        args.margin = hubmod.DEFAULT_MARGIN
+    for name, v, ok in (("--delta", delta, delta > 0), ("--tau", tau, tau > 0), ("--horizon", args.horizon, args.horizon >= tau),
+                        ("--freeze", args.freeze, args.freeze is None or args.freeze >= 0),
+                        ("--margin", args.margin, args.margin >= 0), ("--port", args.port, 0 <= args.port <= 65535)):
+        if not ok:
+            raise UsageError(f"{name}: bad value {v!r}" + (" (must be >= --tau)" if name == "--horizon" else ""))
+    cell = parse_cell(args.cell)
+    if cell is not None:
+        from .monitoring import cell_size
+
+        try:
+            cell_size(delta + args.margin, tau, 0.0, cell)
+        except ValueError as e:
+            raise UsageError(f"--cell: {e} (the hub separates to --delta + --margin)") from None
+    config = hubmod.HubConfig(safety_distance=delta, tau=tau, horizon=args.horizon, cell=cell, freeze=args.freeze,
+                              margin=args.margin)
+    try:
+        created = hubmod.ensure_tokens_file(args.tokens)
+        tokens = hubmod.TokenStore(args.tokens)
+    except (OSError, ValueError) as e:
+        return fail(str(e))
+    logging.basicConfig(level=getattr(logging, args.log_level.upper()), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if created:
+        print(f"utm4d: created tokens file {args.tokens} (mode 0600, no drones yet): add drones with "
+              f"`utm4d serve --tokens {args.tokens} --add-drone ID`", file=sys.stderr)
+    else:
+        print(f"utm4d: tokens file {args.tokens} ({len(tokens)} drones)", file=sys.stderr)
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"utm4d: warning: listening on {args.host}, not loopback: use TLS in front of it", file=sys.stderr)
+
+    async def run() -> None:
+        hub = hubmod.Hub(config, tokens, hubmod.Journal(args.db))
+        try:
+            server = hubmod.HubServer(hub, args.host, args.port, log_level=args.log_level.lower())
+        except OSError as e:
+            raise UsageError(f"--host/--port: cannot listen on {args.host}:{args.port}: {e.strerror}") from None
+        def started(server: hubmod.HubServer) -> None:
+            print(f"utm4d hub on {server.url} (read API /traffic /conflicts /plans/ID, docs {server.url}/docs, "
+                  f"drone link {server.url.replace('http', 'ws', 1)}/ws/drone); journal {args.db}; "
+                  f"delta {delta:g} m + margin {args.margin:g} m, tau {tau:g} s, horizon {args.horizon:g} s, "
+                  f"freeze {config.freeze_s:g} s", file=sys.stderr, flush=True)
+
+        await server.serve_forever(started)
+
+    asyncio.run(run())
+    return EXIT_OK
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -148,18 +401,74 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="fewer and smaller points (smoke test)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", metavar="DIR", default=None, help="write PNG plots and the JSON here")
+    p.add_argument("--max-uavs", type=int, default=None, help="skip points above N UAVs (scale: >= 1000000 adds the 158 km point)")
+    p.add_argument("--timeshift-budget", type=float, default=None, help="wall-clock budget per time-shift run, s")
+    p.add_argument("--exhaustive-budget", type=float, default=None, help="budget per exhaustive detection (scale), s")
 
     # -- track (follower, offline) ---------------------------------------------------------------
     p = add("track", cmd_track, "fly a plan offline with the 4D follower and a PX4-like vehicle model")
     p.add_argument("plan", metavar="PLAN")
+    from .follower import DEFAULT_FOLLOWER, FOLLOWERS
+
+    p.add_argument("--follower", choices=FOLLOWERS, default=DEFAULT_FOLLOWER,
+                   help=f"trajectory follower (default {DEFAULT_FOLLOWER})")
+    p.add_argument("--lookahead", type=float, default=None, help="look-ahead distance, m (default 1.5)")
+    p.add_argument("--rate", type=float, default=20.0, help="follower rate, Hz (default 20)")
+    p.add_argument("--wind", type=float, default=0.0, help="mean wind with gusts, m/s (default 0)")
+    p.add_argument("--noise", type=float, default=0.0, help="GNSS position noise std, m (default 0)")
+    p.add_argument("--vehicle", choices=["px4", "ideal"], default="px4",
+                   help="PX4-calibrated model (default) or an instant velocity response")
+    p.add_argument("--seed", type=int, default=0, help="random seed for drift, gusts and noise")
+    p.add_argument("--smooth", action="store_true", help="smooth (cubic Hermite) reference curve")
+    p.add_argument("--log", metavar="CSV", default=None, help="write t,x,y,z,vx,vy,vz,cmd_vx,cmd_vy,cmd_vz")
+    p.add_argument("--plot", metavar="DIR", default=None, help="write PNG plots like the paper's Fig. 13")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
 
     # -- sim / fly (vehicles) ----------------------------------------------------------------------
     p = add("sim", cmd_sim, "mocked PX4 multicopters speaking MAVLink over UDP")
+    p.add_argument("plans", nargs="*", metavar="PLANS", help="one vehicle per plan, at its first waypoint")
+    p.add_argument("--count", type=int, default=None, help="vehicles without plans (default 1)")
+    p.add_argument("--base-port", type=int, default=14540, help="instance i sends to 127.0.0.1:BASE+i (default 14540)")
+    p.add_argument("--home", default=None, metavar="LAT,LON,ALT", help="home without plans (default PX4's)")
+    p.add_argument("--wind", type=float, default=0.0, help="mean wind with gusts, m/s (default 0)")
+    p.add_argument("--noise", type=float, default=0.0, help="GNSS position noise std, m (default 0)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (vehicle i uses SEED+i)")
+    p.add_argument("--armable-after", type=float, default=1.0, help="s before pre-arm checks pass (default 1)")
+    p.add_argument("--print-homes", action="store_true", help="print 'instance port sysid lat lon alt' and exit")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
 
     p = add("fly", cmd_fly, "fly one plan through MAVSDK offboard control")
+    p.add_argument("plan", metavar="PLAN")
+    p.add_argument("--connect", default="udpin://0.0.0.0:14540",
+                   help="MAVSDK connection URL (default udpin://0.0.0.0:14540, PX4 SITL instance 0)")
+    p.add_argument("--hub", default=None, metavar="URL", help="UTM hub to register with")
+    p.add_argument("--token", default=None, help="this drone's hub token (default: env UTM4D_TOKEN)")
+    p.add_argument("--start-at", default=None, metavar="ISO|+SECONDS",
+                   help="plan t = 0 at this instant (default: the plan's start, else at the first waypoint)")
+    p.add_argument("--follower", choices=FOLLOWERS, default=DEFAULT_FOLLOWER,
+                   help=f"trajectory follower (default {DEFAULT_FOLLOWER})")
+    p.add_argument("--lookahead", type=float, default=None, help="look-ahead distance, m (default 1.5)")
+    p.add_argument("--connect-timeout", type=float, default=30.0,
+                   help="s to wait for a healthy, armable vehicle (default 30; then exit 3)")
+    p.add_argument("--log", metavar="CSV", default=None, help="write t,x,y,z,vx,vy,vz,cmd_vx,cmd_vy,cmd_vz")
+    p.add_argument("--plot", metavar="DIR", default=None, help="write PNG plots like the paper's Fig. 13")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
 
     # -- serve / demo (hub) ------------------------------------------------------------------------
     p = add("serve", cmd_serve, "run the UTM hub")
+    p.add_argument("--host", default="127.0.0.1", help="listen address (default loopback)")
+    p.add_argument("--port", type=int, default=8765, help="TCP port (default 8765)")
+    p.add_argument("--delta", type=float, default=None, help="safety distance, m (default 50)")
+    p.add_argument("--tau", type=float, default=None, help="monitoring period and waypoint spacing, s (default 5)")
+    p.add_argument("--horizon", type=float, default=60.0, help="monitoring horizon, s (default 60)")
+    p.add_argument("--cell", default=None, help="cell size DX or DX,DY,DZ, m (default max(delta+margin, tau*v_max))")
+    p.add_argument("--freeze", type=float, default=None, help="never move waypoints closer in time than this, s (default 2 tau)")
+    p.add_argument("--margin", type=float, default=None, help="tracking margin added to delta when resolving, m (default 2)")
+    p.add_argument("--db", default="utm4d-hub.sqlite", help="SQLite journal (default ./utm4d-hub.sqlite)")
+    p.add_argument("--tokens", default="utm4d-tokens.yaml", help="YAML `drone_id: token` (default ./utm4d-tokens.yaml, created if missing)")
+    p.add_argument("--add-drone", action="append", metavar="ID", help="add a drone to the tokens file, print its token, exit")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
 
     p = add("demo", cmd_demo, "hub + three mocked PX4 drones in one process: the paper's in-flight tests")
     return parser

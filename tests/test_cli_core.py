@@ -1,0 +1,269 @@
+"""`utm4d detect` / `utm4d resolve` on real files: bad input (one line, exit 2, nothing written) and round trips."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from utm4d.cli import main
+from utm4d.monitoring import detect_exhaustive
+from utm4d.plans import Traffic, load_plans
+
+ROOT = Path(__file__).resolve().parents[1]
+CROSSING = ROOT / "flightplans" / "scenario_crossing.yaml"
+
+GOOD = """id: {id}
+priority: 0
+max_speed: 20.0
+waypoints:
+  - [0, 0, 50, 0]
+  - [100, 0, 50, 10]
+  - [200, 0, 50, 20]
+"""
+
+# (name, file text, expected fragments of the one-line error besides the file name)
+BAD = [
+    ("one_waypoint", "id: u1\nmax_speed: 5\nwaypoints:\n  - [0, 0, 10, 0]\n", ["plan u1", "waypoints", "at least 2"]),
+    (
+        "time_not_increasing",
+        "id: u1\nmax_speed: 5\nwaypoints:\n  - [0, 0, 10, 0]\n  - [5, 0, 10, 5]\n  - [6, 0, 10, 5]\n",
+        ["plan u1", "waypoints[2].t", "not after"],
+    ),
+    (
+        "position_nan",
+        "id: u1\nmax_speed: 5\nwaypoints:\n  - {x: 0, y: 0, z: 10, t: 0}\n  - {x: 1, y: .nan, z: 10, t: 5}\n",
+        ["plan u1", "waypoints[1].y", "not finite"],
+    ),
+    (
+        "time_inf",
+        "id: u1\nmax_speed: 5\nwaypoints:\n  - [0, 0, 10, 0]\n  - [1, 0, 10, .inf]\n",
+        ["plan u1", "waypoints[1].t", "not finite"],
+    ),
+    (
+        "waypoint_unknown_key",
+        "id: u1\nmax_speed: 5\nwaypoints:\n  - {x: 0, y: 0, z: 10, t: 0}\n  - {x: 1, y: 0, z: 10, t: 5, w: 1}\n",
+        ["plan u1", "waypoints[1]", "unknown key 'w'"],
+    ),
+    (
+        "plan_unknown_key",
+        "id: u1\nmax_speed: 5\nspeed: 3\nwaypoints:\n  - [0, 0, 10, 0]\n  - [1, 0, 10, 5]\n",
+        ["plan u1", "speed", "unknown key"],
+    ),
+    (
+        "too_fast",
+        "id: u1\nmax_speed: 5\nwaypoints:\n  - [0, 0, 10, 0]\n  - [10, 0, 10, 5]\n  - [100, 0, 10, 10]\n",
+        ["plan u1", "waypoints[2]", "max_speed 5"],
+    ),
+    (
+        "not_a_number",
+        "id: u1\nmax_speed: 5\nwaypoints:\n  - {x: abc, y: 0, z: 10, t: 0}\n  - {x: 1, y: 0, z: 10, t: 5}\n",
+        ["plan u1", "waypoints[0].x", "not a number"],
+    ),
+    (
+        "scenario_second_plan_short_waypoint",
+        "plans:\n  - id: ok\n    max_speed: 5\n    waypoints: [[0, 0, 10, 0], [1, 0, 10, 5]]\n"
+        "  - id: u1\n    max_speed: 5\n    waypoints: [[0, 0, 10, 0], [1, 0, 10]]\n",
+        ["plan u1", "waypoints[1]", "expected [x, y, z, t]"],
+    ),
+    ("missing_max_speed", "id: u1\nwaypoints:\n  - [0, 0, 10, 0]\n  - [1, 0, 10, 5]\n", ["plan u1", "max_speed", "missing"]),
+]
+
+
+def run(argv, capsys):
+    rc = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def commands(paths, out_dir):
+    return {
+        "detect": ["detect", *paths, "--json"],
+        "resolve": ["resolve", *paths, "-o", out_dir, "--json"],
+    }
+
+
+@pytest.mark.parametrize("command", ["detect", "resolve"])
+@pytest.mark.parametrize("name,text,fragments", BAD, ids=[b[0] for b in BAD])
+def test_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, command, name, text, fragments):
+    good = tmp_path / "good.yaml"
+    good.write_text(GOOD.format(id="good"))
+    bad = tmp_path / f"{name}.yaml"
+    bad.write_text(text)
+    out_dir = tmp_path / "out"
+    rc, out, err = run(commands([good, bad], out_dir)[command], capsys)
+    assert rc == 2
+    assert out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert str(bad) in lines[0]
+    for f in fragments:
+        assert f in lines[0], (f, lines[0])
+    assert not out_dir.exists()
+
+
+@pytest.mark.parametrize("command", ["detect", "resolve"])
+def test_duplicate_ids_across_files(tmp_path, capsys, command):
+    a, b = tmp_path / "a.yaml", tmp_path / "b.yaml"
+    a.write_text(GOOD.format(id="u1"))
+    b.write_text(GOOD.format(id="u1"))
+    out_dir = tmp_path / "out"
+    rc, out, err = run(commands([a, b], out_dir)[command], capsys)
+    assert rc == 2 and out == ""
+    (line,) = err.strip().splitlines()
+    assert str(b) in line and "plan u1" in line and "id" in line and "duplicate" in line and str(a) in line
+    assert not out_dir.exists()
+
+
+def test_bad_input_leaves_an_existing_out_dir_untouched(tmp_path, capsys):
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    (out_dir / "good.yaml").write_text("old\n")
+    good = tmp_path / "good.yaml"
+    good.write_text(GOOD.format(id="good"))
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(BAD[1][1])
+    rc, _, _ = run(["resolve", good, bad, "-o", out_dir], capsys)
+    assert rc == 2
+    assert sorted(p.name for p in out_dir.iterdir()) == ["good.yaml"]
+    assert (out_dir / "good.yaml").read_text() == "old\n"
+
+
+@pytest.mark.parametrize(
+    "extra,fragment",
+    [
+        (["--cell", "10"], "safety distance"),
+        (["--cell", "60"], "tau*v_max"),  # 5 s * 20 m/s = 100 m
+        (["--cell", "1,2"], "--cell"),
+        (["--delta", "-5"], "--delta"),
+        (["--max-iterations", "-1"], "--max-iterations"),
+        (["--method", "timeshift", "--mode", "continuous"], "continuous"),
+    ],
+)
+def test_bad_options_exit_2(tmp_path, capsys, extra, fragment):
+    out_dir = tmp_path / "out"
+    rc, out, err = run(["resolve", CROSSING, "-o", out_dir, *extra], capsys)
+    assert rc == 2 and out == ""
+    (line,) = err.strip().splitlines()
+    assert fragment in line
+    assert not out_dir.exists()
+
+
+def test_out_dir_is_a_file(tmp_path, capsys):
+    f = tmp_path / "out"
+    f.write_text("x")
+    rc, _, err = run(["resolve", CROSSING, "-o", f], capsys)
+    assert rc == 2 and "not a directory" in err and f.read_text() == "x"
+
+
+# ----------------------------------------------------------------------------------------------
+# Round trips
+
+
+@pytest.mark.parametrize("method,mode", [("geometric", "waypoint"), ("timeshift", "waypoint"), ("geometric", "continuous")])
+def test_resolve_shipped_scenario_round_trips(tmp_path, capsys, method, mode):
+    sc = load_plans([CROSSING])
+    out_dir = tmp_path / "out"
+    before = Traffic.from_plans(sc.plans, 5.0)
+    assert detect_exhaustive(before.points, before.owner, 50.0, 5.0).shape[0] > 0  # real conflicts
+    rc, out, err = run(["resolve", CROSSING, "-o", out_dir, "--json", "--method", method, "--mode", mode], capsys)
+    assert rc == 0, err
+    summary = json.loads(out)
+    assert list(summary) == ["iterations", "remaining_conflicts", "mean_deviation", "seconds", "unresolved"]
+    assert summary["remaining_conflicts"] == 0 and summary["unresolved"] == [] and summary["iterations"] >= 1
+    assert summary["mean_deviation"] > 0 and summary["seconds"] >= 0
+    assert sorted(p.name for p in out_dir.iterdir()) == sorted(f"{p.id}.yaml" for p in sc.plans)
+    # the written plans load, keep their attributes, and have no conflicts by the exhaustive oracle
+    rc, out, err = run(["detect", "--mode", "exhaustive", "--json", "--delta", "50", "--tau", "5", out_dir], capsys)
+    assert rc == 0 and json.loads(out)["conflicts"] == []
+    if mode == "continuous":
+        rc, out, err = run(["detect", "--mode", "continuous", "--json", out_dir], capsys)
+        assert rc == 0 and json.loads(out)["conflicts"] == []
+    revised = {p.id: p for p in load_plans([out_dir]).plans}
+    for p in sc.plans:
+        r = revised[p.id]
+        assert (r.priority, r.max_speed, r.origin, r.start) == (p.priority, p.max_speed, p.origin, p.start)
+        if method == "geometric":  # resampled to tau, arrival times kept
+            np.testing.assert_allclose(r.times, before.plan_points(sc.plans.index(p))[:, 3], atol=1e-6)
+        else:
+            assert r.times[0] >= p.times[0] - 1e-9 and r.times[-1] >= p.times[-1] - 1e-9
+
+
+def test_resolve_keeps_the_higher_priority_plan_and_readable_summary(tmp_path, capsys):
+    out_dir = tmp_path / "out"
+    rc, out, _ = run(["resolve", CROSSING, "-o", out_dir], capsys)
+    assert rc == 0
+    assert "remaining conflicts: 0" in out and "mean deviation" in out
+    sc = load_plans([CROSSING])
+    top = max(sc.plans, key=lambda p: p.priority)
+    written = load_plans([out_dir / f"{top.id}.yaml"]).plans[0]
+    expect = Traffic.from_plans([top], 5.0).points
+    np.testing.assert_allclose(written.waypoints, expect, atol=1e-6)
+
+
+def test_resolve_reports_what_it_cannot_fix_exit_1(tmp_path, capsys):
+    # a slow drone (2 m/s) in the way of a higher-priority one: it cannot dodge 50 m in time
+    doc = {
+        "params": {"delta": 50.0, "tau": 5.0},
+        "plans": [
+            {"id": "slow", "priority": 0, "max_speed": 2.0, "waypoints": [[0, 0, 50, 0], [20, 0, 50, 10]]},
+            {"id": "fast", "priority": 1, "max_speed": 20.0, "waypoints": [[10, -100, 50, 0], [10, 100, 50, 20]]},
+        ],
+    }
+    f = tmp_path / "s.yaml"
+    f.write_text(yaml.safe_dump(doc))
+    out_dir = tmp_path / "out"
+    rc, out, _ = run(["resolve", f, "-o", out_dir, "--json"], capsys)
+    assert rc == 1
+    summary = json.loads(out)
+    assert summary["remaining_conflicts"] > 0
+    assert any(u["reason"] == "cannot be separated within max_speed" and u["plan"] == "slow" for u in summary["unresolved"])
+    assert {p.id for p in load_plans([out_dir]).plans} == {"slow", "fast"}  # written, and still valid plans
+
+
+def test_resolve_exhaustive_mode_matches_grid(tmp_path, capsys):
+    outs = []
+    for mode in ("waypoint", "exhaustive"):
+        rc, out, _ = run(["resolve", CROSSING, "-o", tmp_path / mode, "--json", "--mode", mode], capsys)
+        assert rc == 0
+        outs.append(json.loads(out))
+    assert outs[0]["iterations"] == outs[1]["iterations"]
+    assert outs[0]["mean_deviation"] == outs[1]["mean_deviation"]
+
+
+def test_console_script_subprocess(tmp_path):
+    exe = shutil.which("utm4d", path=str(Path(sys.executable).parent))
+    assert exe, "utm4d console script not installed in this environment"
+    out_dir = tmp_path / "out"
+    p = subprocess.run([exe, "resolve", str(CROSSING), "-o", str(out_dir), "--json"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["remaining_conflicts"] == 0
+    p = subprocess.run([exe, "resolve", str(tmp_path / "missing.yaml"), "-o", str(out_dir)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "missing.yaml" in p.stderr
+
+
+def test_resolve_continuous_mode_clears_losses_between_samples(tmp_path, capsys):
+    doc = {
+        "params": {"delta": 50.0, "tau": 5.0},
+        "plans": [
+            {"id": "east", "priority": 1, "max_speed": 40.0, "waypoints": [[-450, 0, 50, 2.5], [450, 0, 50, 47.5]]},
+            {"id": "north", "priority": 0, "max_speed": 40.0, "waypoints": [[0, -450, 50, 2.5], [0, 450, 50, 47.5]]},
+        ],
+    }
+    f = tmp_path / "s.yaml"
+    f.write_text(yaml.safe_dump(doc))
+    rc, out, _ = run(["detect", f, "--mode", "continuous", "--json"], capsys)
+    assert rc == 0 and len(json.loads(out)["conflicts"]) == 1
+    rc, out, _ = run(["resolve", f, "-o", tmp_path / "wp", "--json"], capsys)
+    assert rc == 0 and json.loads(out)["iterations"] == 0  # the waypoint rule sees nothing
+    rc, out, _ = run(["resolve", f, "-o", tmp_path / "cont", "--json", "--mode", "continuous"], capsys)
+    assert rc == 0 and json.loads(out)["remaining_conflicts"] == 0
+    for mode in ("continuous", "exhaustive"):
+        rc, out, _ = run(["detect", tmp_path / "cont", "--mode", mode, "--json"], capsys)
+        assert rc == 0 and json.loads(out)["conflicts"] == []
