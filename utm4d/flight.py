@@ -111,8 +111,10 @@ class _Flight:
     def __init__(self, plan: Any, link: VehicleLink, *, follower: str, lookahead: float | None,
                  start: datetime | None, rate_hz: float, settle_s: float,
                  plan_updates: "asyncio.Queue[np.ndarray] | None",
-                 on_sample: Callable[[FlightSample], Any] | None, link_loss_timeout_s: float):
+                 on_sample: Callable[[FlightSample], Any] | None, link_loss_timeout_s: float,
+                 follower_options: dict[str, Any] | None = None):
         self.plan = plan
+        self.follower_options = dict(follower_options or {})
         self.link = link
         self.waypoints = np.asarray(plan.waypoints, dtype=float)
         self.follower_name = follower
@@ -169,6 +171,7 @@ class _Flight:
         elif wait < -0.5:
             self.event(f"at the first waypoint {-wait:.1f} s late", logging.WARNING)
         kw: dict[str, Any] = {"rate_hz": self.rate_hz} if self.follower_name == "feedforward" else {}
+        kw.update(self.follower_options)
         self.follower = make_follower(self.follower_name, wp, self.plan.max_speed, self.lookahead, **kw)
         self.event(f"following plan {self.plan.id} with {self.follower_name} at {self.rate_hz:g} Hz")
         status = await self._follow(start_loop, t_end)
@@ -274,7 +277,8 @@ async def fly(plan: Any, connect: str = DEFAULT_CONNECT, *, follower: str = DEFA
               stop: asyncio.Event | None = None,
               plan_updates: "asyncio.Queue[np.ndarray] | None" = None,
               on_sample: Callable[[FlightSample], Any] | None = None,
-              drones_in_process: int = 1, name: str | None = None) -> FlightResult:
+              drones_in_process: int = 1, name: str | None = None,
+              follower_options: dict[str, Any] | None = None) -> FlightResult:
     """Fly ``plan`` (a :class:`utm4d.plans.Plan`) on the vehicle at ``connect``.
 
     Raises :class:`VehicleTimeout` when no healthy, armable vehicle shows up within
@@ -282,7 +286,8 @@ async def fly(plan: Any, connect: str = DEFAULT_CONNECT, *, follower: str = DEFA
     plan begins; otherwise returns a :class:`FlightResult` (also after ``stop`` or a link loss).
     ``start_at``: datetime or ``+SECONDS`` / ISO text; default ``plan.start``, else as soon as
     the drone is at the first waypoint. Several flights may run at once in one event loop
-    (pass ``drones_in_process`` so MAVSDK's executor is sized for them).
+    (pass ``drones_in_process`` so MAVSDK's executor is sized for them). ``follower_options``: extra
+    keyword arguments of the follower (e.g. ``{"cruise_speed": 2.7}`` for ``constant``).
     """
     start = parse_start_at(start_at) if isinstance(start_at, str) else start_at
     if start is None:
@@ -293,7 +298,7 @@ async def fly(plan: Any, connect: str = DEFAULT_CONNECT, *, follower: str = DEFA
     link = VehicleLink(connect, name=name or f"fly {plan.id}")
     flight = _Flight(plan, link, follower=follower, lookahead=lookahead, start=start, rate_hz=rate_hz,
                      settle_s=settle_s, plan_updates=plan_updates, on_sample=on_sample,
-                     link_loss_timeout_s=link_loss_timeout_s)
+                     link_loss_timeout_s=link_loss_timeout_s, follower_options=follower_options)
     status, message = "completed", ""
     try:
         connect_task = asyncio.create_task(link.connect(connect_timeout_s, drones_in_process=drones_in_process))

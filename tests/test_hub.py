@@ -1,0 +1,601 @@
+"""The UTM hub over real sockets: uvicorn in-process on a free port, real WebSocket clients.
+
+Simulated drones are plain async loops that fly their current plan with perfect tracking and talk
+to the hub through :class:`utm4d.hub_client.HubClient` (no MAVSDK, no mock of the hub).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from websockets.asyncio.client import connect
+from websockets.asyncio.server import serve as ws_serve
+from websockets.exceptions import ConnectionClosed
+
+from utm4d import messages as m
+from utm4d.hub import (
+    Hub,
+    HubConfig,
+    HubServer,
+    TokenStore,
+    add_drone,
+    ensure_tokens_file,
+    estimate_trajectory,
+    read_tokens,
+    splice_revision,
+)
+from utm4d.hub_client import HubClient, drone_link_url
+from utm4d.journal import Journal
+from utm4d.plans import Plan, plan_from_dict, position_at
+
+TOKENS = {"hi": "token-of-hi-0123456789", "lo": "token-of-lo-0123456789", "x": "token-of-x-0123456789"}
+DELTA, TAU, MARGIN = 4.0, 0.5, 0.5
+
+
+def straight(drone_id: str, priority: int, a, b, duration: float = 8.0, n: int = 9) -> Plan:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    wp = [[*(a + (b - a) * k / (n - 1)), duration * k / (n - 1)] for k in range(n)]
+    return plan_from_dict({"id": drone_id, "priority": priority, "max_speed": 6.0, "waypoints": wp})
+
+
+def dipping(drone_id: str, priority: int, duration: float = 8.0) -> Plan:
+    """Along x at y = 8 m, dipping to y = 1 m at mid-plan: 1 m from `straight` along y = 0."""
+    t = np.linspace(0.0, duration, 17)
+    wp = np.column_stack([-12 + 24 * t / duration, 1 + 7 * np.abs(t - duration / 2) / (duration / 2),
+                          np.full_like(t, 10.0), t])
+    return plan_from_dict({"id": drone_id, "priority": priority, "max_speed": 6.0, "waypoints": wp.tolist()})
+
+
+@pytest.fixture
+async def hub(tmp_path):
+    cfg = HubConfig(safety_distance=DELTA, tau=TAU, horizon=10.0, margin=MARGIN)
+    h = Hub(cfg, TokenStore(tokens=TOKENS), Journal(tmp_path / "journal.sqlite"))
+    async with HubServer(h) as srv:
+        yield h, srv
+
+
+def free_udp_port() -> int:
+    """A UDP port free right now on 127.0.0.1 (bound and released)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+async def raw_register(url: str, drone_id: str, token: str, plan: Plan | None = None, revision: int = 0):
+    """Open a raw WebSocket, send `register`, return (socket, parsed reply)."""
+    plan = plan or straight(drone_id, 0, (0, 0, 10), (10, 0, 10))
+    ws = await connect(drone_link_url(url))
+    reg = m.Register(id=drone_id, token=token, epoch=time.time(), plan=m.PlanBody.from_plan(plan), revision=revision)
+    await ws.send(m.dump(reg))
+    return ws, m.parse_hub_message(await asyncio.wait_for(ws.recv(), 5))
+
+
+async def closed(ws) -> bool:
+    try:
+        await asyncio.wait_for(ws.recv(), 5)
+    except ConnectionClosed:
+        return True
+    return False
+
+
+async def until(pred, timeout: float = 5.0) -> None:
+    t0 = time.monotonic()
+    while not pred():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError("condition not reached in time")
+        await asyncio.sleep(0.02)
+
+
+# ---------------------------------------------------------------------------------------------
+# registration and security
+
+
+async def test_register_accepted_and_rejected(hub):
+    h, srv = hub
+    ws, reply = await raw_register(srv.url, "hi", TOKENS["hi"])
+    assert isinstance(reply, m.Accepted) and reply.id == "hi" and reply.tau == TAU
+    assert reply.telemetry_period <= 0.5  # >= 2 Hz
+    for drone_id, token in [("hi", "wrong-token-000000"), ("nobody", TOKENS["hi"]), ("lo", TOKENS["hi"])]:
+        bad, reply = await raw_register(srv.url, drone_id, token)
+        assert isinstance(reply, m.Rejected), (drone_id, reply)
+        assert "token" in reply.reason and TOKENS["hi"] not in reply.reason
+        assert await closed(bad)
+    assert "lo" not in h.drones and "nobody" not in h.drones and h.rejections == 3
+    # a plan that is not flyable is rejected with the field and index named
+    wp = straight("lo", 0, (0, 0, 10), (10, 0, 10)).waypoints.copy()
+    wp[3, 3] = wp[2, 3]
+    bad, reply = await raw_register(srv.url, "lo", TOKENS["lo"], Plan("lo", 0, 6.0, wp))
+    assert isinstance(reply, m.Rejected) and "waypoints[3].t" in reply.reason
+    assert await closed(bad)
+    # the first message must be `register`
+    other = await connect(drone_link_url(srv.url))
+    await other.send(m.dump(m.Ack(revision=1)))
+    err = m.parse_hub_message(await other.recv())
+    assert isinstance(err, m.Error) and err.code == "state"
+    assert await closed(other)
+    # the accepted link is still served
+    await ws.send(m.dump(m.Telemetry(time=time.time(), position=[1, 2, 3], velocity=[0, 0, 0])))
+    await until(lambda: h.drones["hi"].sample is not None)
+    await ws.close()
+
+
+async def test_telemetry_only_for_self(hub):
+    h, srv = hub
+    ws_hi, _ = await raw_register(srv.url, "hi", TOKENS["hi"])
+    ws_lo, _ = await raw_register(srv.url, "lo", TOKENS["lo"])
+    await ws_hi.send(m.dump(m.Telemetry(time=time.time(), position=[5, 5, 5], velocity=[0, 0, 0], id="lo")))
+    err = m.parse_hub_message(await asyncio.wait_for(ws_hi.recv(), 5))
+    assert isinstance(err, m.Error) and err.code == "forbidden"
+    assert h.drones["lo"].sample is None and h.drones["hi"].sample is None
+    await ws_hi.send(m.dump(m.Telemetry(time=time.time(), position=[1, 1, 1], velocity=[0, 0, 0], id="hi")))
+    await until(lambda: h.drones["hi"].sample is not None)
+    np.testing.assert_allclose(h.drones["hi"].sample.position, [1, 1, 1])
+    assert h.drones["lo"].sample is None
+    # acking a revision that was never sent is refused
+    await ws_lo.send(m.dump(m.Ack(revision=7)))
+    err = m.parse_hub_message(await asyncio.wait_for(ws_lo.recv(), 5))
+    assert isinstance(err, m.Error) and err.code == "state"
+    await ws_hi.close()
+    await ws_lo.close()
+
+
+async def test_malformed_input_does_not_take_the_hub_down(hub):
+    h, srv = hub
+    good, _ = await raw_register(srv.url, "hi", TOKENS["hi"])
+    evil, _ = await raw_register(srv.url, "x", TOKENS["x"])
+    cycles = h.cycles
+    garbage = ["{oops", "[]", "null", '{"v": 9, "type": "ack", "revision": 1}', '{"v": 1, "type": "nope"}',
+               '{"v": 1, "type": "telemetry", "time": 1, "position": [NaN, 0, 0], "velocity": [0, 0, 0]}',
+               json.dumps({"v": 1, "type": "register", "id": "hi", "token": TOKENS["hi"], "epoch": 0,
+                           "plan": {"max_speed": 1, "waypoints": [[0, 0, 0, 0], [1, 0, 0, 1]]}})]
+    for text in garbage:
+        await evil.send(text)
+        err = m.parse_hub_message(await asyncio.wait_for(evil.recv(), 5))
+        assert isinstance(err, m.Error), text
+    await evil.send(b"\xff\xfe binary")
+    assert isinstance(m.parse_hub_message(await asyncio.wait_for(evil.recv(), 5)), m.Error)
+    assert h.drones["hi"].conn is not None  # the register on x's link did not take over hi
+    # an oversized frame closes that link only
+    await evil.send("x" * (m.MAX_MESSAGE_BYTES + 10))
+    assert await closed(evil)
+    # garbage before registering: error and closed socket
+    anon = await connect(drone_link_url(srv.url))
+    await anon.send("definitely not json")
+    assert isinstance(m.parse_hub_message(await anon.recv()), m.Error)
+    assert await closed(anon)
+    # the well-formed peer is still served, the read API answers, monitoring goes on
+    await good.send(m.dump(m.Telemetry(time=time.time(), position=[3, 2, 1], velocity=[0, 0, 0])))
+    await until(lambda: h.drones["hi"].sample is not None)
+    async with httpx.AsyncClient(base_url=srv.url) as http:
+        r = await http.get("/traffic")
+        assert r.status_code == 200
+        ids = {d["id"] for d in r.json()["drones"]}
+        assert ids == {"hi", "x"}
+    await until(lambda: h.cycles > cycles + 1)
+    assert h.bad_messages >= len(garbage) + 2
+    await good.close()
+
+
+async def test_tokens_file(tmp_path):
+    p = tmp_path / "sub" / "tokens.yaml"
+    assert ensure_tokens_file(p) and not ensure_tokens_file(p)
+    assert stat.S_IMODE(p.stat().st_mode) == 0o600
+    assert read_tokens(p) == {}
+    store = TokenStore(p)
+    assert not store.verify("a", "anything-at-all")
+    tok = add_drone(p, "a")
+    assert stat.S_IMODE(p.stat().st_mode) == 0o600 and len(tok) >= 24
+    os.utime(p, (time.time() + 5, time.time() + 5))  # mtime granularity: make the change visible
+    assert store.verify("a", tok)  # re-read on change
+    assert not store.verify("a", tok[:-1]) and not store.verify("b", tok)
+    with pytest.raises(ValueError, match="already has a token"):
+        add_drone(p, "a")
+    with pytest.raises(ValueError, match="must match"):
+        add_drone(p, "a b")
+    p.write_text("- just\n- a list\n")
+    with pytest.raises(ValueError, match="expected a mapping"):
+        TokenStore(p)
+    os.utime(p, (time.time() + 10, time.time() + 10))
+    assert store.verify("a", tok)  # a broken edit keeps the previous tokens
+
+
+# ---------------------------------------------------------------------------------------------
+# numeric helpers
+
+
+def test_estimate_trajectory_shift_anchor_horizon():
+    wp = np.array([[0, 0, 0, 0.0], [10, 0, 0, 10.0], [20, 0, 0, 20.0]])
+    est = estimate_trajectory(wp, now=3.2, horizon=5.0, tau=1.0)
+    np.testing.assert_allclose(est[:, 3], [4, 5, 6, 7, 8])  # grid k*tau inside [now, now + horizon]
+    np.testing.assert_allclose(est[:, 0], est[:, 3])
+    late = estimate_trajectory(wp, now=3.2, horizon=5.0, tau=1.0, schedule_offset=2.0)
+    np.testing.assert_allclose(late[:, 0], late[:, 3] - 2.0)  # 2 s late: 2 m behind at 1 m/s
+    anch = estimate_trajectory(wp, now=3.2, horizon=10.0, tau=1.0, anchor=np.array([3.2, 4.0, 0.0]))
+    np.testing.assert_allclose(anch[0], [3.2, 4.0, 0.0, 3.2])  # starts at the reported position
+    np.testing.assert_allclose(anch[1:, 3], np.arange(4.0, 14.0))
+    assert anch[1, 1] == pytest.approx(4.0 * (10 - 4) / (10 - 3.2))  # rejoins the plan at t = 10
+    np.testing.assert_allclose(anch[-4:, 1], 0.0, atol=1e-12)  # t = 10..13: on the plan
+    ph = estimate_trajectory(wp, now=3.2, horizon=5.0, tau=1.0, phase=0.25)
+    np.testing.assert_allclose(ph[:, 3], [3.25, 4.25, 5.25, 6.25, 7.25])  # the plan's own grid
+    end = estimate_trajectory(wp, now=17.5, horizon=10.0, tau=1.0)
+    np.testing.assert_allclose(end[:, 3], [18, 19, 20])  # the final waypoint closes it
+    assert estimate_trajectory(wp, now=20.5, horizon=10.0, tau=1.0).shape == (0, 4)
+    assert estimate_trajectory(wp, now=-30.0, horizon=10.0, tau=1.0).shape == (0, 4)
+
+
+def test_splice_revision_replaces_only_the_moved_span():
+    plan = np.array([[x, 0, 0, float(x)] for x in range(0, 21, 2)])  # every 2 s
+    rev = np.array([[t, 0, 0, t] for t in np.arange(5.0, 16.0, 1.0)])
+    moved = np.zeros(rev.shape[0], bool)
+    moved[4:6] = True  # t = 9, 10
+    rev[4:6, 1] = 3.0
+    out = splice_revision(plan, rev, moved, min_gap=0.25)
+    np.testing.assert_allclose(out[:, 3], [0, 2, 4, 6, 8, 9, 10, 11, 12, 14, 16, 18, 20])
+    np.testing.assert_allclose(out[out[:, 3] == 9, 1], 3.0)
+    np.testing.assert_allclose(out[out[:, 3] == 8, 1], 0.0)
+    assert (np.diff(out[:, 3]) > 0).all()
+
+
+def test_cycle_moves_only_connected_lower_priority_drones():
+    from utm4d.hub import DroneSnapshot, monitoring_cycle
+
+    cfg = HubConfig(safety_distance=DELTA, tau=TAU, horizon=10.0, margin=MARGIN)
+    hi, lo = straight("hi", 1, (-12, 0, 10), (12, 0, 10)), dipping("lo", 0)
+    snaps = [DroneSnapshot("hi", 1, 6.0, hi.waypoints, 0.0, None, True),
+             DroneSnapshot("lo", 0, 6.0, lo.waypoints, 0.0, None, True)]
+    res = monitoring_cycle(snaps, -0.5, cfg)
+    assert [(e.a, e.b) for e in res.events] == [(0, 1)] and res.events[0].distance == pytest.approx(1.0, abs=0.3)
+    assert list(res.revised) == [1] and res.unresolved == []
+    new = res.revised[1]
+    assert (np.diff(new[:, 3]) > 0).all()
+    t = np.linspace(0, 8, 801)
+    d = np.linalg.norm(position_at(hi.waypoints, t) - position_at(new, t), axis=1)
+    assert d.min() >= DELTA + MARGIN - 0.05  # separated to delta + margin
+    # waypoints due within the freeze window never move
+    due = new[:, 3] < -0.5 + cfg.freeze_s
+    np.testing.assert_allclose(position_at(new, new[due, 3]), position_at(lo.waypoints, new[due, 3]))
+    assert res.continuous == []  # nothing below delta between the waypoints either
+    # a disconnected drone cannot hear a revision: it is not moved, and the other one has priority
+    snaps[1].movable = False
+    res = monitoring_cycle(snaps, -0.5, cfg)
+    assert res.events and res.revised == {} and res.unresolved == [(0, 1)]
+
+
+def test_cycle_reports_losses_between_waypoints():
+    """The paper's crossing (flightplans/uav0, uav1; delta 10 m, tau 5 s): whatever the resolution
+    does, a closest approach below delta between the revised waypoints is reported, and only then."""
+    from utm4d.hub import DroneSnapshot, monitoring_cycle
+    from utm4d.plans import load_plans
+
+    root = Path(__file__).resolve().parents[1]
+    plans = load_plans([root / "flightplans" / f"uav{i}.yaml" for i in range(2)]).plans
+    cfg = HubConfig(safety_distance=10.0, tau=5.0, horizon=60.0, margin=2.0)
+    snaps = [DroneSnapshot(p.id, p.priority, p.max_speed, p.waypoints, 0.0, None, True) for p in plans]
+    res = monitoring_cycle(snaps, -1.0, cfg)
+    assert list(res.revised) == [0]  # uav0 has the lower priority
+    t = np.arange(0.0, 37.5, 0.01)
+    dense = np.linalg.norm(position_at(res.revised[0], t) - position_at(plans[1].waypoints, t), axis=1)
+    if dense.min() < cfg.safety_distance:
+        assert len(res.continuous) == 1
+        a, b, tm, dist = res.continuous[0]
+        assert (a, b) == (0, 1) and dist == pytest.approx(dense.min(), abs=0.02)
+        assert tm == pytest.approx(t[dense.argmin()], abs=0.05)
+    else:
+        assert res.continuous == []
+
+
+def test_plans_in_another_frame_are_converted_both_ways():
+    from utm4d.hub import enu_to_frame
+    from utm4d.plans import Origin
+
+    a, b = Origin(lat=37.41, lon=-6.0, alt=0.0), Origin(lat=37.4109, lon=-5.9989, alt=5.0)
+    p = np.array([[0.0, 0.0, 10.0], [120.0, -40.0, 30.0]])
+    q = enu_to_frame(p, b, a)
+    assert q[0] == pytest.approx([97.3, 99.9, 15.0], abs=0.5)  # b is ~97 m east, ~100 m north, 5 m up
+    np.testing.assert_allclose(enu_to_frame(q, a, b), p, atol=1e-6)
+    assert enu_to_frame(p, None, a) is p and enu_to_frame(p, a, a) is p
+
+
+async def test_silent_connection_is_closed(tmp_path):
+    cfg = HubConfig(safety_distance=DELTA, tau=TAU, register_timeout=0.3)
+    async with HubServer(Hub(cfg, TokenStore(tokens=TOKENS))) as srv:
+        ws = await connect(drone_link_url(srv.url))
+        t0 = time.monotonic()
+        assert await closed(ws)
+        assert 0.2 < time.monotonic() - t0 < 3.0
+
+
+async def test_second_registration_replaces_the_first_link(hub):
+    h, srv = hub
+    first, _ = await raw_register(srv.url, "hi", TOKENS["hi"])
+    second, reply = await raw_register(srv.url, "hi", TOKENS["hi"], revision=2)
+    assert isinstance(reply, m.Accepted)
+    assert await closed(first)
+    assert h.drones["hi"].revision == 2
+    await second.send(m.dump(m.Telemetry(time=time.time(), position=[0, 0, 0], velocity=[0, 0, 0], revision=2)))
+    await until(lambda: h.drones["hi"].sample is not None and h.drones["hi"].conn is not None)
+    await second.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# two drones on a conflicting course
+
+
+class SimDrone:
+    """Flies the client's current plan with perfect tracking; logs (UNIX s, x, y, z)."""
+
+    def __init__(self, client: HubClient):
+        self.client = client
+        self.log: list[tuple[float, float, float, float]] = []
+
+    async def fly(self, until_t: float) -> None:
+        c = self.client
+        while True:
+            now = time.time()
+            t = now - c.epoch
+            p = position_at(c.plan.waypoints, t)
+            c.update(t, p, [0.0, 0.0, 0.0], schedule_offset=0.0)
+            self.log.append((now, *p))
+            if t > until_t:
+                return
+            await asyncio.sleep(0.05)
+
+
+async def test_conflict_revises_only_the_lower_priority_drone(hub, tmp_path):
+    h, srv = hub
+    epoch = time.time() + 1.0
+    hi = HubClient(srv.url, straight("hi", 1, (-12, 0, 10), (12, 0, 10)), TOKENS["hi"], epoch=epoch)
+    lo_updates: asyncio.Queue[np.ndarray] = asyncio.Queue()
+    lo = HubClient(srv.url, dipping("lo", 0), TOKENS["lo"], epoch=epoch, plan_updates=lo_updates)
+    original_lo = lo.plan.waypoints.copy()
+    async with hi, lo:
+        await hi.wait_accepted(5)
+        await lo.wait_accepted(5)
+        a, b = SimDrone(hi), SimDrone(lo)
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(a.fly(8.3))
+            tg.create_task(b.fly(8.3))
+        async with httpx.AsyncClient(base_url=srv.url) as http:
+            traffic = (await http.get("/traffic")).json()
+            conflicts = (await http.get("/conflicts")).json()
+            plan_lo = (await http.get("/plans/lo")).json()
+            plan_hi = (await http.get("/plans/hi")).json()
+            assert (await http.get("/plans/nobody")).status_code == 404
+            assert (await http.get("/openapi.json")).status_code == 200
+    # only the lower-priority drone was revised, with the reason
+    assert hi.revision == 0 and hi.revisions.empty()
+    assert lo.revision >= 1
+    updates = []
+    while not lo.revisions.empty():
+        updates.append(lo.revisions.get_nowait())
+    assert [u.revision for u in updates] == list(range(1, lo.revision + 1))  # monotonic, none skipped
+    first = updates[0].reason
+    assert first.conflicts and first.conflicts[0].other == "hi" and first.conflicts[0].other_priority == 1
+    assert first.conflicts[0].distance < DELTA
+    assert 0.0 < first.conflicts[0].t < 8.0
+    assert lo_updates.qsize() == len(updates)  # each one handed to the flight loop
+    assert not np.array_equal(lo.plan.waypoints, original_lo)
+    # flown separation (perfect tracking): never below delta, although the plans came within 1 m
+    la, lb = np.array(a.log), np.array(b.log)
+    n = min(len(la), len(lb))
+    assert np.abs(la[:n, 0] - lb[:n, 0]).max() < 0.05  # same clock
+    dist = np.linalg.norm(la[:n, 1:] - lb[:n, 1:], axis=1)
+    assert dist.min() >= DELTA, dist.min()
+    planned = np.linalg.norm(position_at(original_lo, la[:n, 0] - epoch) - la[:n, 1:], axis=1)
+    assert planned.min() < 1.5
+    # read API
+    by_id = {d["id"]: d for d in traffic["drones"]}
+    assert by_id["lo"]["revision"] == lo.revision and by_id["hi"]["revision"] == 0
+    assert by_id["lo"]["acked_revision"] == lo.revision and by_id["lo"]["revision_in_use"] == lo.revision
+    assert plan_lo["revision"] == lo.revision
+    np.testing.assert_allclose(plan_lo["waypoints"], lo.plan.waypoints)
+    assert plan_lo["reason"]["conflicts"][0]["other"] == "hi"
+    assert plan_hi["revision"] == 0 and plan_hi["history"] == []
+    every = conflicts["current"] + conflicts["past"]
+    assert every and all(c["drones"] == ["hi", "lo"] for c in every)
+    revs = [r for c in every for r in c["resolution"]["revisions"]]
+    assert {r["drone"] for r in revs} == {"lo"} and len(revs) == lo.revision
+    # journal: both registrations, every revision with its ack, the conflicts, downsampled telemetry
+    await h.journal.flush()
+    j = h.journal
+    rows = await asyncio.to_thread(j.plans)
+    assert {(r["drone_id"], r["source"]) for r in rows} >= {("hi", "register"), ("lo", "register"), ("lo", "revision")}
+    lo_revs = [r for r in rows if r["source"] == "revision"]
+    assert [r["revision"] for r in lo_revs] == list(range(1, lo.revision + 1))
+    assert all(r["drone_id"] == "lo" and r["acked"] is not None for r in lo_revs)
+    np.testing.assert_allclose(lo_revs[-1]["waypoints"], lo.plan.waypoints)
+    jc = await asyncio.to_thread(j.conflicts)
+    assert {c["id"] for c in jc} == {c["id"] for c in every}
+    tel = await asyncio.to_thread(j.telemetry, "lo")
+    assert 5 <= len(tel) <= 12  # ~9 s of 2 Hz telemetry kept at 1 Hz
+    assert j.errors == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# the client on its own: stale revisions, reconnection with back-off
+
+
+async def test_client_never_applies_a_stale_revision():
+    """A scripted peer (real WebSocket server) sends revisions 2, 1, 2, 3: 2 and 3 are applied."""
+    acks: list[m.Ack] = []
+    plan = straight("lo", 0, (0, 0, 10), (10, 0, 10))
+    wp = plan.waypoints.copy()
+    reason = m.RevisionReason(conflicts=[], safety_distance=4.0, margin=0.5, detected_at=time.time())
+
+    def revision(n: int, dy: float, drone_id: str = "lo") -> str:
+        w = wp.copy()
+        w[:, 1] += dy
+        return m.dump(m.PlanRevision(id=drone_id, revision=n, waypoints=w.tolist(), reason=reason, issued_at=0))
+
+    async def handler(ws):
+        reg = m.parse_drone_message(await ws.recv())
+        assert isinstance(reg, m.Register) and reg.revision == 0
+        await ws.send(m.dump(m.Accepted(id=reg.id, revision=0, safety_distance=4, tau=0.5, telemetry_period=0.5,
+                                        hub_time=time.time())))
+        for text in (revision(2, 1.0), revision(1, 2.0), revision(2, 3.0), revision(4, 4.0, "hi"), revision(3, 5.0)):
+            await ws.send(text)
+        async for text in ws:
+            msg = m.parse_drone_message(text)
+            if isinstance(msg, m.Ack):
+                acks.append(msg)
+
+    async with ws_serve(handler, "127.0.0.1", 0) as server:
+        port = server.sockets[0].getsockname()[1]
+        updates: asyncio.Queue[np.ndarray] = asyncio.Queue()
+        async with HubClient(f"http://127.0.0.1:{port}", plan, "tok", epoch=time.time(), plan_updates=updates) as c:
+            await until(lambda: len(acks) == 5)
+    assert [(a.revision, a.accepted) for a in acks] == [(2, True), (1, False), (2, False), (4, False), (3, True)]
+    assert "stale" in acks[1].detail and c.stale_revisions == 2
+    assert c.revision == 3
+    np.testing.assert_allclose(c.plan.waypoints[:, 1], wp[:, 1] + 5.0)
+    got = [updates.get_nowait()[0, 1] for _ in range(updates.qsize())]
+    assert got == [1.0, 5.0]
+
+
+async def test_client_reconnects_and_keeps_its_revision(tmp_path):
+    cfg = HubConfig(safety_distance=DELTA, tau=TAU, horizon=10.0, margin=MARGIN)
+    h1 = Hub(cfg, TokenStore(tokens=TOKENS), Journal(tmp_path / "j.sqlite"))
+    srv1 = HubServer(h1)
+    port = srv1.port
+    client = HubClient(srv1.url, straight("lo", 0, (0, 0, 10), (10, 0, 10)), TOKENS["lo"], epoch=time.time(),
+                       revision=4, backoff=(0.1, 0.4))
+    async with client:
+        await asyncio.sleep(0.3)  # nothing listening yet: the client backs off and retries
+        assert not client.accepted.is_set()
+        await srv1.start()
+        await client.wait_accepted(5)
+        assert h1.drones["lo"].revision == 4  # monotonic from what the drone flies
+        connects = client.connects
+        await srv1.stop()
+        h2 = Hub(cfg, TokenStore(tokens=TOKENS), Journal(tmp_path / "j.sqlite"))
+        async with HubServer(h2, port=port):
+            await until(lambda: "lo" in h2.drones and h2.drones["lo"].conn is not None, timeout=5)
+            assert client.connects > connects and h2.drones["lo"].revision == 4
+            client.update(1.0, [1, 0, 10], [1, 0, 0])
+            await until(lambda: h2.drones["lo"].sample is not None)
+
+
+async def test_client_rejected_is_final(hub):
+    h, srv = hub
+    c = HubClient(srv.url, straight("lo", 0, (0, 0, 10), (10, 0, 10)), "not-the-token", epoch=time.time())
+    async with c:
+        from utm4d.hub_client import HubRejected
+
+        with pytest.raises(HubRejected, match="bad token"):
+            await c.wait_accepted(5)
+    assert c.connects == 1 and "lo" not in h.drones
+
+
+# ---------------------------------------------------------------------------------------------
+# the real command line
+
+
+def test_serve_cli(tmp_path):
+    tokens, db = tmp_path / "tokens.yaml", tmp_path / "hub.sqlite"
+    exe = [sys.executable, "-m", "utm4d.cli"]
+    bad = subprocess.run([*exe, "serve", "--tau", "-1"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--tau" in bad.stderr
+    proc = subprocess.Popen([*exe, "serve", "--port", "0", "--tokens", str(tokens), "--db", str(db), "--tau", "1",
+                             "--log-level", "warning"], stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        url = None
+        lines = []
+        t0 = time.monotonic()
+        while url is None and time.monotonic() - t0 < 30:
+            line = proc.stderr.readline()
+            lines.append(line)
+            if line.startswith("utm4d hub on "):
+                url = line.split()[3]
+        assert url, lines
+        assert any("created tokens file" in ln for ln in lines)
+        assert stat.S_IMODE(tokens.stat().st_mode) == 0o600
+        r = httpx.get(f"{url}/traffic", timeout=5)
+        assert r.status_code == 200 and r.json()["tau"] == 1.0 and r.json()["drones"] == []
+        assert httpx.get(f"{url}/docs", timeout=5).status_code == 200
+    finally:
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=20)
+    assert rc == 0
+    assert db.exists()
+    add = subprocess.run([*exe, "serve", "--tokens", str(tokens), "--add-drone", "uav7"], capture_output=True,
+                         text=True, timeout=60)
+    assert add.returncode == 0 and add.stdout.startswith("uav7: ")
+    assert read_tokens(Path(tokens)) == {"uav7": add.stdout.split()[1]}
+
+
+# ---------------------------------------------------------------------------------------------
+# end to end: hub + two mocked PX4 vehicles + two `fly` flights with the hub link (real time)
+
+
+@pytest.mark.slow
+async def test_fly_with_hub_swaps_the_plan_mid_flight(tmp_path):
+    from datetime import datetime, timedelta, timezone
+
+    from utm4d.flight import fly
+    from utm4d.hub_client import flight_link
+    from utm4d.mock_vehicle import MockVehicle, fleet_configs
+
+    origin = {"lat": 37.41, "lon": -6.0, "alt": 0.0}
+    hi = plan_from_dict({"id": "hi", "priority": 1, "max_speed": 4.0, "origin": origin,
+                         "waypoints": [[10.0 * k, 0.0, 10.0, 4.0 * k] for k in range(7)]})
+    lo = plan_from_dict({"id": "lo", "priority": 0, "max_speed": 4.0, "origin": origin,  # 2 m from hi at t = 16
+                         "waypoints": [[0, 12, 10, 0], [30, 12, 10, 12], [40, 2, 10, 16], [50, 12, 10, 20],
+                                       [60, 12, 10, 24]]})
+    delta, t_end = 5.0, 24.0
+    # horizon 8 s: the conflict (within delta + margin from t = 13.2 s) is first seen in flight
+    cfg = HubConfig(safety_distance=delta, tau=1.0, horizon=8.0, margin=2.0)
+    hub = Hub(cfg, TokenStore(tokens=TOKENS), Journal(tmp_path / "j.sqlite"))
+    configs = fleet_configs([hi, lo], base_port=free_udp_port(), armable_after_s=0.0, seed=3)
+    configs[1].target_port = free_udp_port()
+    vehicles = [MockVehicle(c) for c in configs]
+    start = datetime.now(timezone.utc) + timedelta(seconds=20)
+    async with HubServer(hub) as srv:
+        try:
+            for v in vehicles:
+                await v.start()
+
+            async def one(plan, config):
+                async with flight_link(srv.url, plan, TOKENS[plan.id], start) as hooks:
+                    r = await fly(plan, f"udpin://127.0.0.1:{config.port}", start_at=start, drones_in_process=2,
+                                  connect_timeout_s=10.0, plan_updates=hooks["plan_updates"],
+                                  on_sample=hooks["on_sample"])
+                    return r, hooks["client"]
+
+            (r_hi, c_hi), (r_lo, c_lo) = await asyncio.gather(one(hi, configs[0]), one(lo, configs[1]))
+        finally:
+            for v in vehicles:
+                await v.stop()
+        plan_lo = hub.plan_view("lo")
+    assert r_hi.status == "completed" and r_lo.status == "completed", (r_hi.events, r_lo.events)
+    assert c_hi.revision == 0 and c_lo.revision >= 1
+    revised = [e for e in r_lo.events if e.startswith("plan revised")]
+    assert revised and not any(e.startswith("plan revised") for e in r_hi.events)
+    first_swap = c_lo.revisions.get_nowait().received_at - start.timestamp()
+    assert 3.0 < first_swap < 13.0 - cfg.freeze_s  # mid-flight, before the conflict
+    np.testing.assert_allclose(r_lo.waypoints, c_lo.plan.waypoints)
+    assert plan_lo["revision"] == c_lo.revision
+    # flown distance from the logs (plan clock = one shared start): never below delta
+    t = np.arange(0.0, t_end, 0.05)
+    p_hi = np.stack([np.interp(t, r_hi.log.t, r_hi.log.pos[:, k]) for k in range(3)], axis=1)
+    p_lo = np.stack([np.interp(t, r_lo.log.t, r_lo.log.pos[:, k]) for k in range(3)], axis=1)
+    flown = np.linalg.norm(p_hi - p_lo, axis=1)
+    planned = np.linalg.norm(position_at(hi.waypoints, t) - position_at(lo.waypoints, t), axis=1)
+    print(f"fly --hub: {c_lo.revision} revision(s) to lo, first at t = {first_swap:.2f} s; min distance planned "
+          f"{planned.min():.2f} m, flown {flown.min():.2f} m (delta {delta:g} m); finish hi "
+          f"{r_hi.metrics['finish_time']:.2f} s, lo {r_lo.metrics['finish_time']:.2f} s (schedule {t_end:g} s)")
+    assert planned.min() < 2.5 and flown.min() >= delta, (planned.min(), flown.min())
+    for r, p in ((r_hi, hi), (r_lo, lo)):
+        assert r.metrics["finish_time"] == pytest.approx(p.waypoints[-1, 3], abs=0.5)

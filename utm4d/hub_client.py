@@ -1,0 +1,313 @@
+"""The drone side of the hub link (paper Fig. 4, UAV <-> UTM): register, stream telemetry, take revisions.
+
+:class:`HubClient` is owned by the flight (``async with HubClient(...) as hub:``). It connects to the
+hub's WebSocket with exponential back-off, registers the plan it flies (and, on a reconnect, the
+revision it flies), sends the latest state given to :meth:`HubClient.update` at the hub's telemetry
+rate, and receives ``plan_revision`` messages: a revision not newer than the one in use is never
+applied (acked as refused); a newer one is validated, becomes the current plan, is handed to the
+flight loop (``plan_updates`` queue of (n, 4) waypoint arrays and/or the ``on_revision`` callback)
+and acked. If the hub goes away the drone keeps flying its current plan; the client reconnects.
+A rejected registration (unknown id, bad token, bad plan) is final: :attr:`HubClient.rejected`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import random
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+from urllib.parse import urlsplit, urlunsplit
+
+import numpy as np
+from websockets.asyncio.client import connect
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+
+from . import messages as m
+from .plans import Plan, PlanError, validate_waypoints
+
+log = logging.getLogger("utm4d.hub_client")
+
+DRONE_PATH = "/ws/drone"
+SPEED_SLACK = 1.05  # accept revisions up to 5 % above max_speed (the hub's own slack)
+
+
+def drone_link_url(hub: str) -> str:
+    """``http://host:port`` (the hub's base URL) -> ``ws://host:port/ws/drone``; ws(s):// kept."""
+    u = urlsplit(hub if "://" in hub else f"http://{hub}")
+    scheme = {"http": "ws", "https": "wss", "ws": "ws", "wss": "wss"}.get(u.scheme)
+    if scheme is None or not u.netloc:
+        raise ValueError(f"--hub: expected http://HOST:PORT, got {hub!r}")
+    path = u.path.rstrip("/")
+    if not path.endswith(DRONE_PATH):
+        path += DRONE_PATH
+    return urlunsplit((scheme, u.netloc, path, "", ""))
+
+
+async def _first_of(*coros: Any) -> None:
+    """Run coroutines as tasks until the first ends; cancel and await the others; re-raise its error."""
+    tasks = [asyncio.ensure_future(c) for c in coros]
+    try:
+        done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+    for t in done:
+        if not t.cancelled() and t.exception() is not None:
+            raise t.exception()  # type: ignore[misc]
+
+
+class HubRejected(Exception):
+    """The hub refused the registration (reason from the hub)."""
+
+
+@dataclass
+class RevisionUpdate:
+    """A revision applied by the client: the new plan (own ENU frame, plan s) and why."""
+
+    revision: int
+    plan: Plan
+    reason: m.RevisionReason
+    received_at: float  # UNIX s
+
+
+@dataclass
+class _State:
+    t: float  # plan s
+    position: list[float]  # ENU m
+    velocity: list[float]  # ENU m/s
+    schedule_offset: float  # s, > 0 = late
+    stamp: float  # UNIX s of the sample
+
+
+class HubClient:
+    """One drone's link to the hub. Start with ``async with`` (or ``start``/``stop``)."""
+
+    def __init__(
+        self,
+        hub_url: str,
+        plan: Plan,
+        token: str,
+        *,
+        epoch: float | None = None,
+        revision: int = 0,
+        plan_updates: "asyncio.Queue[np.ndarray] | None" = None,
+        on_revision: Callable[[RevisionUpdate], Any] | None = None,
+        telemetry_period: float = 0.5,
+        backoff: tuple[float, float] = (0.5, 10.0),
+        open_timeout: float = 5.0,
+    ):
+        self.url = drone_link_url(hub_url)
+        self.plan = plan
+        self.token = token
+        self.epoch = epoch  # UNIX s of plan t = 0; None: taken from the first update()
+        self.revision = revision
+        self.plan_updates = plan_updates
+        self.on_revision = on_revision
+        self.telemetry_period = telemetry_period
+        self.backoff = backoff
+        self.open_timeout = open_timeout
+        self.revisions: asyncio.Queue[RevisionUpdate] = asyncio.Queue()
+        self.connected = asyncio.Event()
+        self.accepted = asyncio.Event()
+        self.rejected: str | None = None
+        self.connects = 0
+        self.telemetry_sent = 0
+        self.stale_revisions = 0
+        self.errors: list[m.Error] = []
+        self._state: _State | None = None
+        self._sent_stamp = -1.0
+        self._have_epoch = asyncio.Event()
+        if epoch is not None:
+            self._have_epoch.set()
+        self._task: asyncio.Task[None] | None = None
+
+    # -- lifecycle -----------------------------------------------------------------------------
+
+    async def start(self) -> "HubClient":
+        self._task = asyncio.create_task(self._run(), name=f"hub-client-{self.plan.id}")
+        return self
+
+    async def stop(self) -> None:
+        if self._task is None:
+            return
+        self._task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._task
+        self._task = None
+
+    async def __aenter__(self) -> "HubClient":
+        return await self.start()
+
+    async def __aexit__(self, *exc: Any) -> None:
+        await self.stop()
+
+    async def wait_accepted(self, timeout: float | None = None) -> None:
+        """Wait for the first accepted registration; raises :class:`HubRejected` if refused."""
+        waiter = asyncio.ensure_future(self.accepted.wait())
+        try:
+            assert self._task is not None, "start() first"
+            await asyncio.wait({waiter, self._task}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            waiter.cancel()
+        if self.rejected is not None:
+            raise HubRejected(self.rejected)
+        if not self.accepted.is_set():
+            raise asyncio.TimeoutError(f"hub {self.url}: not registered within {timeout} s")
+
+    # -- from the flight loop --------------------------------------------------------------------
+
+    def update(
+        self, t: float, position: Any, velocity: Any, schedule_offset: float = 0.0, epoch: float | None = None
+    ) -> None:
+        """The drone's state at plan time ``t`` s (ENU m, m/s; offset s > 0 = late). Never blocks.
+
+        Until the plan's ``epoch`` (UNIX s of t = 0) is known the client does not register; it is
+        taken from ``epoch`` or else from this first sample (now - t).
+        """
+        now = time.time()
+        if self.epoch is None:
+            self.epoch = float(epoch) if epoch is not None else now - t
+            self._have_epoch.set()
+        self._state = _State(
+            float(t), [float(v) for v in position], [float(v) for v in velocity], float(schedule_offset), now
+        )
+
+    # -- the link ----------------------------------------------------------------------------------
+
+    async def _run(self) -> None:
+        await self._have_epoch.wait()
+        delay = self.backoff[0]
+        while True:
+            try:
+                async with connect(
+                    self.url, open_timeout=self.open_timeout, max_size=m.MAX_MESSAGE_BYTES, ping_interval=5,
+                    ping_timeout=5,
+                ) as ws:
+                    self.connects += 1
+                    self.connected.set()
+                    try:
+                        if await self._session(ws):
+                            delay = self.backoff[0]
+                    finally:
+                        self.connected.clear()
+            except HubRejected as e:
+                self.rejected = str(e)
+                log.error("hub %s rejected %s: %s", self.url, self.plan.id, e)
+                return
+            except (OSError, ConnectionClosed, InvalidHandshake, asyncio.TimeoutError, m.ProtocolError) as e:
+                log.warning("hub %s: link down (%s: %s); retrying in %.1f s", self.url, type(e).__name__, e, delay)
+            except InvalidURI as e:
+                self.rejected = str(e)
+                log.error("hub %s: %s", self.url, e)
+                return
+            await asyncio.sleep(delay * random.uniform(0.8, 1.2))
+            delay = min(delay * 2, self.backoff[1])
+
+    async def _session(self, ws: Any) -> bool:
+        """Register and run telemetry + revisions until the link drops. True if it was accepted."""
+        assert self.epoch is not None
+        reg = m.Register(
+            id=self.plan.id, token=self.token, epoch=self.epoch, plan=m.PlanBody.from_plan(self.plan),
+            revision=self.revision,
+        )
+        await ws.send(m.dump(reg))
+        reply = m.parse_hub_message(await asyncio.wait_for(ws.recv(), self.open_timeout))
+        if isinstance(reply, m.Rejected):
+            raise HubRejected(reply.reason)
+        if isinstance(reply, m.Error):
+            raise HubRejected(f"{reply.code}: {reply.message}")
+        if not isinstance(reply, m.Accepted):
+            raise m.ProtocolError("state", f"expected accepted, got {reply.type}")
+        period = min(self.telemetry_period, reply.telemetry_period)
+        self.accepted.set()
+        log.info("hub %s: %s registered (revision %d)", self.url, self.plan.id, self.revision)
+        await _first_of(self._telemetry_loop(ws, period), self._receive_loop(ws))
+        return True
+
+    async def _telemetry_loop(self, ws: Any, period: float) -> None:
+        while True:
+            s = self._state
+            if s is not None and s.stamp > self._sent_stamp:
+                msg = m.Telemetry(
+                    time=s.stamp, position=s.position, velocity=s.velocity, schedule_offset=s.schedule_offset,
+                    revision=self.revision,
+                )
+                await ws.send(m.dump(msg))
+                self._sent_stamp = s.stamp
+                self.telemetry_sent += 1
+            await asyncio.sleep(period)
+
+    async def _receive_loop(self, ws: Any) -> None:
+        async for text in ws:
+            try:
+                msg = m.parse_hub_message(text)
+            except m.ProtocolError as e:
+                log.warning("hub %s: bad message: %s", self.url, e)
+                await ws.send(m.dump(e.to_error()))
+                continue
+            if isinstance(msg, m.PlanRevision):
+                await ws.send(m.dump(self._take_revision(msg)))
+            elif isinstance(msg, m.Error):
+                self.errors.append(msg)
+                log.warning("hub %s: error %s: %s", self.url, msg.code, msg.message)
+
+    def _take_revision(self, msg: m.PlanRevision) -> m.Ack:
+        """Apply a revision if it is newer than the one in use and flyable; the ack to send."""
+        if msg.id != self.plan.id:
+            return m.Ack(revision=msg.revision, accepted=False, detail=f"revision is for {msg.id}, not {self.plan.id}")
+        if msg.revision <= self.revision:
+            self.stale_revisions += 1
+            log.warning("hub %s: stale revision %d ignored (flying %d)", self.url, msg.revision, self.revision)
+            return m.Ack(revision=msg.revision, accepted=False, detail=f"stale: flying revision {self.revision}")
+        wp = np.asarray(msg.waypoints, dtype=float)
+        try:
+            validate_waypoints(wp, self.plan.max_speed * SPEED_SLACK, "<plan_revision>", self.plan.id)
+        except PlanError as e:
+            log.warning("hub %s: revision %d refused: %s", self.url, msg.revision, e)
+            return m.Ack(revision=msg.revision, accepted=False, detail=str(e)[:500])
+        update = RevisionUpdate(msg.revision, self.plan.with_waypoints(wp), msg.reason, time.time())
+        if self.on_revision is not None:
+            try:
+                self.on_revision(update)
+            except Exception as e:  # the flight refused it: keep flying the current plan
+                log.warning("hub %s: revision %d refused by the flight: %s", self.url, msg.revision, e)
+                return m.Ack(revision=msg.revision, accepted=False, detail=f"flight refused: {e}"[:500])
+        self.revision = msg.revision
+        self.plan = update.plan
+        if self.plan_updates is not None:
+            self.plan_updates.put_nowait(wp)
+        self.revisions.put_nowait(update)
+        who = ", ".join(f"{c.other} (conflict {c.conflict_id}, {c.distance:.1f} m)" for c in msg.reason.conflicts)
+        log.info("hub %s: %s flies revision %d (%s)", self.url, self.plan.id, msg.revision, who or "no reason given")
+        return m.Ack(revision=msg.revision, accepted=True)
+
+
+@contextlib.asynccontextmanager
+async def flight_link(hub_url: str, plan: Plan, token: str, start: Any = None):
+    """A :class:`HubClient` wired to :func:`utm4d.flight.fly`: yields its ``plan_updates`` / ``on_sample``.
+
+    ``start`` (datetime or None) is the plan's t = 0; when None the epoch is taken from the flight's
+    first sample (the flight starts the plan when the drone is at its first waypoint). The follower's
+    ``time_error`` (negative = behind) is sent as ``schedule_offset`` (positive = behind).
+    """
+    if start is None and getattr(plan, "start", None) is not None:
+        start = plan.start
+    epoch = None
+    if start is not None:
+        from datetime import timezone
+
+        epoch = (start if start.tzinfo is not None else start.replace(tzinfo=timezone.utc)).timestamp()
+    updates: asyncio.Queue[np.ndarray] = asyncio.Queue()
+    client = HubClient(hub_url, plan, token, epoch=epoch, plan_updates=updates)
+
+    def on_sample(s: Any) -> None:
+        client.update(s.t, s.position, s.velocity, -float(s.time_error), getattr(s, "epoch", None))
+
+    async with client:
+        yield {"plan_updates": updates, "on_sample": on_sample, "client": client}
+    if client.rejected:
+        log.error("hub %s refused %s: %s (flown without the hub)", client.url, plan.id, client.rejected)
