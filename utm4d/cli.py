@@ -329,7 +329,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         except ValueError as e:
             raise UsageError(f"--cell: {e} (the hub separates to --delta + --margin)") from None
     config = hubmod.HubConfig(safety_distance=delta, tau=tau, horizon=args.horizon, cell=cell, freeze=args.freeze,
-                              margin=args.margin)
+                              margin=args.margin, mode=args.mode)
     try:
         created = hubmod.ensure_tokens_file(args.tokens)
         tokens = hubmod.TokenStore(args.tokens)
@@ -465,6 +465,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cell", default=None, help="cell size DX or DX,DY,DZ, m (default max(delta+margin, tau*v_max))")
     p.add_argument("--freeze", type=float, default=None, help="never move waypoints closer in time than this, s (default 2 tau)")
     p.add_argument("--margin", type=float, default=None, help="tracking margin added to delta when resolving, m (default 2)")
+    p.add_argument("--mode", choices=["continuous", "waypoint"], default="continuous",
+                   help="continuous (default): keep the interpolated plans apart between waypoints too; "
+                        "waypoint: the paper's waypoint rule only")
     p.add_argument("--db", default="utm4d-hub.sqlite", help="SQLite journal (default ./utm4d-hub.sqlite)")
     p.add_argument("--tokens", default="utm4d-tokens.yaml", help="YAML `drone_id: token` (default ./utm4d-tokens.yaml, created if missing)")
     p.add_argument("--add-drone", action="append", metavar="ID", help="add a drone to the tokens file, print its token, exit")

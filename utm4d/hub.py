@@ -69,6 +69,9 @@ class HubConfig:
     freeze: float | None = None  # s; waypoints closer in time are never moved; None: 2 tau
     margin: float = DEFAULT_MARGIN  # m
     direction: str = "joint"
+    # "continuous": detect and resolve on the exact closest approach of the interpolated plans
+    # (what is flown between waypoints); "waypoint": the paper's waypoint rule only.
+    mode: str = "continuous"
     max_iterations: int = 100
     telemetry_period: float = DEFAULT_TELEMETRY_PERIOD  # s, asked of the drones
     telemetry_stale: float = 2.0  # s; older samples no longer anchor the estimate
@@ -358,7 +361,7 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) ->
         [drones[k].max_speed for k in active],
         [est[k] for k in active],
     )
-    from .deconfliction import grid_detector, resolve_geometric
+    from .deconfliction import grid_detector, resolve_continuous, resolve_geometric
 
     # The hub protects delta + margin (the tracking margin), so that is what it detects and resolves.
     separation = cfg.safety_distance + cfg.margin
@@ -368,10 +371,17 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) ->
     for e in events:
         e.a, e.b = active[e.a], active[e.b]
     result = CycleResult(now, traffic.points.shape[0], events, {}, {}, 0, 0, [], 0.0)
+    if cfg.mode == "continuous":
+        # Losses between waypoints, which the waypoint rule cannot see, are conflicts too.
+        have = {(min(e.a, e.b), max(e.a, e.b)) for e in events}
+        for a, b, tm, dist in _continuous_losses(traffic.points, traffic, separation, cfg.tau, active):
+            if (min(a, b), max(a, b)) not in have:
+                events.append(PairEvent(min(a, b), max(a, b), tm, dist, tm, tm))
     if events:
         movable = np.array([drones[k].movable for k in active])
         frozen = (traffic.points[:, 3] < now + cfg.freeze_s) | ~movable[traffic.owner]
-        res = resolve_geometric(
+        resolver = resolve_continuous if cfg.mode == "continuous" else resolve_geometric
+        res = resolver(
             traffic,
             cfg.safety_distance,
             cfg.tau,
