@@ -77,9 +77,12 @@ def test_long_horizon_reflects_at_the_walls_and_stays_feasible():
 
 
 def test_density_widths():
-    assert width_for_density(1000) == pytest.approx(5000.0)
-    assert width_for_density(100_000) == pytest.approx(50_000.0)
-    assert width_for_density(10_000) == pytest.approx(15_811.4, rel=1e-4)
+    # the paper's density: 100 UAVs in 5 km x 5 km; the box grows 5 -> 15.8 -> 50 -> 158 km
+    assert width_for_density(100) == pytest.approx(5000.0)
+    assert width_for_density(1000) == pytest.approx(15_811.4, rel=1e-4)
+    assert width_for_density(10_000) == pytest.approx(50_000.0)
+    assert width_for_density(100_000) == pytest.approx(158_113.9, rel=1e-4)
+    assert width_for_density(1000, 1000 / 25e6) == pytest.approx(5000.0)
 
 
 @pytest.mark.parametrize("suffix", [".yaml", ".json"])

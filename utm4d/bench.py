@@ -6,7 +6,8 @@ Batteries (all on random straight-line scenarios from :mod:`utm4d.scenarios`):
   Processing time to conflict-free and mean deviation, geometric vs time shift; grid vs exhaustive
   detection; and how the waypoint rule compares with the exact ``continuous`` detector.
 - ``horizon``: the same with N = 30 and T = 100 ... 1000 s.
-- ``scale``: constant density (40 UAVs / km^2), the box grown with N = 1000, 10 000, 100 000:
+- ``scale``: constant density (the paper's 100 UAVs in 5 km x 5 km by default; ``density`` in UAVs per
+  km^2), the box grown with N = 1000, 10 000, 100 000 (15.8, 50, 158 km):
   grid detection time, full detect+resolve cycle time and peak memory (each point in a fresh child
   process), speedups over exhaustive search and over time shift measured in the same run.
 
@@ -37,6 +38,7 @@ from .scenarios import (
     PAPER_SAFETY_DISTANCE,
     PAPER_TAU,
     PAPER_WIDTH,
+    SCALE_DENSITY,
     ScenarioSpec,
     random_traffic,
     width_for_density,
@@ -71,7 +73,7 @@ class BatteryConfig:
 UAVS_N = [10, 20, 30, 40, 50, 60, 70, 80, 90, 100]
 HORIZONS = [100, 200, 300, 400, 500, 600, 700, 800, 900, 1000]
 SCALE_N = [1_000, 10_000, 100_000]
-SCALE_N_HUGE = 1_000_000  # 158 km box: only with max_uavs >= 10^6
+SCALE_N_HUGE = 1_000_000  # 500 km box at the default density: only with max_uavs >= 10^6
 
 
 def make_config(
@@ -83,6 +85,7 @@ def make_config(
     max_uavs: int | None = None,
     timeshift_budget: float | None = None,
     exhaustive_budget: float | None = None,
+    density: float | None = None,
 ) -> BatteryConfig:
     """The battery's points at the paper's parameters (``quick``: a few small points, seconds)."""
     if battery == "uavs":
@@ -101,7 +104,8 @@ def make_config(
             ns = [n for n in ns if n <= max_uavs]
             if not quick and max_uavs >= SCALE_N_HUGE:
                 ns.append(SCALE_N_HUGE)
-        points = [dict(n_uavs=n, width=width_for_density(n), horizon=PAPER_HORIZON) for n in ns]
+        rho = SCALE_DENSITY if density is None else density * 1e-6  # UAVs per m^2
+        points = [dict(n_uavs=n, width=width_for_density(n, rho), horizon=PAPER_HORIZON) for n in ns]
         rep = 2 if quick else 3
         ts_budget, ex_budget = (5.0, 10.0) if quick else (60.0, 120.0)
     else:

@@ -216,6 +216,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             raise UsageError(f"--{name.replace('_', '-')} must be positive")
     if args.max_uavs is not None and args.max_uavs < 1:
         raise UsageError("--max-uavs must be >= 1")
+    if args.density is not None and not args.density > 0:
+        raise UsageError("--density must be positive")
     try:
         cfg = bench.make_config(
             args.battery,
@@ -225,6 +227,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             max_uavs=args.max_uavs,
             timeshift_budget=args.timeshift_budget,
             exhaustive_budget=args.exhaustive_budget,
+            density=args.density,
         )
     except ValueError as e:
         raise UsageError(str(e)) from None
@@ -298,6 +301,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     """The UTM hub (``utm4d.hub``): drone link, monitoring every tau, read API, journal."""
     import asyncio
     import logging
+    import os
 
     from . import hub as hubmod
 
@@ -328,8 +332,21 @@ def cmd_serve(args: argparse.Namespace) -> int:
             cell_size(delta + args.margin, tau, 0.0, cell)
         except ValueError as e:
             raise UsageError(f"--cell: {e} (the hub separates to --delta + --margin)") from None
+    read_token = args.read_token if args.read_token is not None else os.environ.get("UTM4D_READ_TOKEN") or None
+    for name, v, ok in (("--lost-after", args.lost_after, args.lost_after > 0),
+                        ("--conformance-distance", args.conformance_distance,
+                         args.conformance_distance is None or args.conformance_distance > 0),
+                        ("--conformance-offset", args.conformance_offset,
+                         args.conformance_offset is None or args.conformance_offset > 0),
+                        ("--rate-limit", args.rate_limit, args.rate_limit > 0),
+                        ("--read-token", "<hidden>", read_token is None or len(read_token) >= 8)):
+        if not ok:
+            raise UsageError(f"{name}: bad value {v!r}" + (" (at least 8 characters)" if name == "--read-token" else ""))
     config = hubmod.HubConfig(safety_distance=delta, tau=tau, horizon=args.horizon, cell=cell, freeze=args.freeze,
-                              margin=args.margin, mode=args.mode)
+                              margin=args.margin, mode=args.mode, lost_after=args.lost_after,
+                              conformance_distance=args.conformance_distance,
+                              conformance_offset=args.conformance_offset, rate_limit=args.rate_limit,
+                              rate_burst=max(int(2 * args.rate_limit), 4), read_token=read_token)
     try:
         created = hubmod.ensure_tokens_file(args.tokens)
         tokens = hubmod.TokenStore(args.tokens)
@@ -363,7 +380,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    raise NotImplementedError("demo")
+    """``utm4d demo``: hub + mocked PX4s + flights in one process, the paper's in-flight tests (``utm4d.demo``).
+
+    Live lines (stdout; stderr with ``--json``), then the table or one JSON object. Exit 0 when every
+    drone completed its plan, 1 otherwise, 2 bad option, 130 after Ctrl-C (the drones land first).
+    """
+    from . import demo
+
+    try:
+        return demo.cli_demo(args)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -401,7 +428,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="fewer and smaller points (smoke test)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", metavar="DIR", default=None, help="write PNG plots and the JSON here")
-    p.add_argument("--max-uavs", type=int, default=None, help="skip points above N UAVs (scale: >= 1000000 adds the 158 km point)")
+    p.add_argument("--max-uavs", type=int, default=None, help="skip points above N UAVs (scale: >= 1000000 adds a 500 km point)")
+    p.add_argument("--density", type=float, default=None,
+                   help="scale battery: UAVs per km^2 (default 4, the paper's 100 UAVs in 5 km x 5 km)")
     p.add_argument("--timeshift-budget", type=float, default=None, help="wall-clock budget per time-shift run, s")
     p.add_argument("--exhaustive-budget", type=float, default=None, help="budget per exhaustive detection (scale), s")
 
@@ -471,9 +500,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--db", default="utm4d-hub.sqlite", help="SQLite journal (default ./utm4d-hub.sqlite)")
     p.add_argument("--tokens", default="utm4d-tokens.yaml", help="YAML `drone_id: token` (default ./utm4d-tokens.yaml, created if missing)")
     p.add_argument("--add-drone", action="append", metavar="ID", help="add a drone to the tokens file, print its token, exit")
+    p.add_argument("--read-token", default=None, metavar="TOKEN",
+                   help="require `Authorization: Bearer TOKEN` on the read API (or env UTM4D_READ_TOKEN)")
+    p.add_argument("--lost-after", type=float, default=3.0, metavar="S",
+                   help="a drone silent this long is lost: monitored on its extrapolated plan, never revised (default 3)")
+    p.add_argument("--conformance-distance", type=float, default=None, metavar="M",
+                   help="non-conforming beyond this distance from its plan, m (default max(2 margin, delta/2))")
+    p.add_argument("--conformance-offset", type=float, default=None, metavar="S",
+                   help="non-conforming beyond this schedule offset, s (default 2 tau)")
+    p.add_argument("--rate-limit", type=float, default=20.0, metavar="N",
+                   help="frames/s per drone link; a flood of 2N dropped frames closes it (default 20)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
 
     p = add("demo", cmd_demo, "hub + three mocked PX4 drones in one process: the paper's in-flight tests")
+    p.add_argument("--scenario", type=int, choices=[1, 2, 3], default=2,
+                   help="1: two drones (Fig. 14); 2: three drones (Fig. 15, default); "
+                        "3: uav0 at constant speed, no re-resolution (Fig. 16)")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout (live lines on stderr)")
+    p.add_argument("--plot", metavar="DIR", default=None, help="write Fig. 14-16 like PNGs, the JSON and flight CSVs here")
+    p.add_argument("--seed", type=int, default=0, help="mock vehicles' random seed (default 0)")
+    p.add_argument("--follower", choices=FOLLOWERS, default=None,
+                   help=f"the 4D follower of the drones (default {DEFAULT_FOLLOWER}; scenario 3's uav0 flies constant)")
+    p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     return parser
 
 

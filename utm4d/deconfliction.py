@@ -279,7 +279,7 @@ def _apply_feasible(
     1/2, 1/4, 1/8 of its displacement (progress for the next round) before it is rejected.
     """
     owner, offsets = traffic.owner, traffic.offsets
-    plans = np.unique(owner[rows])
+    plans = unique_sorted(owner[rows])
     R = _plan_rows(offsets, plans)  # all rows of the moved plans, sorted
     own = owner[R]
     D = np.zeros((R.shape[0], 3))
@@ -382,6 +382,21 @@ def _describe_remaining(
     return out
 
 
+def unique_sorted(a: np.ndarray) -> np.ndarray:
+    """Sorted unique values of a 1-D integer array.
+
+    Same result as ``np.unique(a)``, but always by sorting: numpy 2.x's hash-based ``np.unique``
+    is ~80x slower on millions of distinct int64 keys (5 s vs 0.06 s on 4 M here).
+    """
+    a = np.sort(np.asarray(a).ravel())
+    if a.size == 0:
+        return a
+    keep = np.empty(a.size, dtype=bool)
+    keep[0] = True
+    np.not_equal(a[1:], a[:-1], out=keep[1:])
+    return a[keep]
+
+
 class _Neighbourhood:
     """Rows by 4D cell of edge ``safety_distance`` x ``tau``, to find the rows near some rows fast.
 
@@ -422,9 +437,9 @@ class _Neighbourhood:
 
     def near(self, rows: np.ndarray) -> np.ndarray:
         """Sorted rows in the 3^4 cell neighbourhood of ``rows`` (a superset, ``rows`` included)."""
-        centre = np.unique(self.key[rows])
+        centre = unique_sorted(self.key[rows])
         lo = (centre[:, None] + self.offs[None, :]).ravel() - 1
-        lo = np.unique(lo)
+        lo = unique_sorted(lo)
         hi = lo + 2
         start = np.searchsorted(self.sorted, lo, side="left")
         stop = np.searchsorted(self.sorted, hi, side="right")
@@ -439,7 +454,7 @@ class _Neighbourhood:
             idx = np.searchsorted(lo, dk, side="right") - 1
             hit = (idx >= 0) & (dk <= hi[np.maximum(idx, 0)])
             found = np.concatenate([found, d[hit]])
-        return np.unique(np.concatenate([found, rows]))
+        return unique_sorted(np.concatenate([found, rows]))
 
 
 def redetect(

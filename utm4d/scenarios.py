@@ -35,8 +35,9 @@ PAPER_HORIZON = 100.0  # s
 PAPER_MAX_SPEED = 20.0  # m/s
 PAPER_SPEED = 10.0  # m/s, half of max_speed (section 3.1.2 feasibility rule)
 PAPER_CELL = 100.0  # m
-# Scale battery density: 1000 UAVs per 5 km x 5 km, i.e. 40 UAVs per km^2.
-SCALE_DENSITY = 1000.0 / (PAPER_WIDTH * PAPER_WIDTH)  # UAVs per m^2
+# Scale battery density: the paper's densest battery-1 point, 100 UAVs per 5 km x 5 km (4 per km^2),
+# so the box grows 5 km -> 15.8 km -> 50 km -> 158 km for N = 100, 1000, 10 000, 100 000.
+SCALE_DENSITY = 100.0 / (PAPER_WIDTH * PAPER_WIDTH)  # UAVs per m^2
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,7 @@ class ScenarioSpec:
 
 
 def width_for_density(n_uavs: int, density: float = SCALE_DENSITY) -> float:
-    """Square side (m) holding ``n_uavs`` at ``density`` UAVs / m^2 (5 km for 1000 at the default)."""
+    """Square side (m) holding ``n_uavs`` at ``density`` UAVs / m^2 (5 km for 100 at the default)."""
     return float(np.sqrt(n_uavs / density))
 
 
