@@ -18,6 +18,7 @@ plan that has one); plans with another origin are converted with pymap3d on the 
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import hmac
 import logging
@@ -34,7 +35,8 @@ from typing import Any, Callable
 
 import numpy as np
 import yaml
-from fastapi import FastAPI, HTTPException
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
@@ -78,10 +80,29 @@ class HubConfig:
     register_timeout: float = 5.0  # s to send `register` after connecting
     send_queue: int = 64  # frames queued per connection before it is dropped as too slow
     journal_telemetry_period: float = 1.0  # s, downsampling of the telemetry journal
+    # -- faults, bad input and security (issue 6)
+    lost_after: float = 3.0  # s without telemetry: the drone is lost (never revised, plan extrapolated)
+    conformance_distance: float | None = None  # m off its (offset-shifted) plan; None: max(2 margin, delta / 2)
+    conformance_offset: float | None = None  # s of |schedule offset|; None: 2 tau
+    rate_limit: float = 20.0  # frames/s per connection (token bucket refill)
+    rate_burst: int = 40  # bucket size; that many frames dropped in a row closes the link
+    max_clock_skew: float = 30.0  # s between a telemetry `time` and the hub clock
+    max_plan_lead: float = 86400.0  # s: a plan may start at most this far in the future
+    read_token: str | None = None  # bearer token for the read API; None: open (loopback default)
 
     @property
     def freeze_s(self) -> float:
         return 2.0 * self.tau if self.freeze is None else float(self.freeze)
+
+    @property
+    def conformance_distance_m(self) -> float:
+        if self.conformance_distance is not None:
+            return float(self.conformance_distance)
+        return max(2.0 * self.margin, 0.5 * self.safety_distance)
+
+    @property
+    def conformance_offset_s(self) -> float:
+        return 2.0 * self.tau if self.conformance_offset is None else float(self.conformance_offset)
 
 
 class TokenStore:
@@ -138,8 +159,12 @@ TOKENS_HEADER = """\
 def read_tokens(path: Path) -> dict[str, str]:
     try:
         doc = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as e:
-        raise ValueError(f"{path}: tokens: {' '.join(str(e).split())}") from None
+    except OSError as e:
+        raise ValueError(f"{path}: tokens: {e.strerror}") from None
+    except yaml.YAMLError as e:  # never echo the file: PyYAML's message quotes the line (a token)
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise ValueError(f"{path}: tokens: not valid YAML ({getattr(e, 'problem', None) or 'syntax error'}{where})") from None
     if doc is None:
         return {}
     if not isinstance(doc, dict):
@@ -478,6 +503,10 @@ class Drone:
     history: list[RevisionRecord] = field(default_factory=list)
     reason: dict[str, Any] | None = None
     telemetry_count: int = 0
+    lost: bool = False  # silent for more than lost_after, or link gone (set by the monitoring cycle)
+    conforming: bool = True  # within conformance_distance / conformance_offset of its plan
+    deviation: np.ndarray | None = None  # (3,) hub frame m: reported minus planned position (last check)
+    restored: bool = False  # reloaded from the journal at start, not re-registered since
 
 
 @dataclass
@@ -552,7 +581,20 @@ class Hub:
         self.last_cycle: dict[str, Any] = {}
         self.rejections = 0
         self.bad_messages = 0
+        self.rate_limited = 0
         self._task: asyncio.Task[None] | None = None
+        self._outbox: list[tuple[Connection, BaseModel]] | None = None  # revisions held until journalled
+        # drone status events (lost / reconnected / non_conforming / conforming), newest last
+        self.events: collections.deque[dict[str, Any]] = collections.deque(maxlen=1000)
+        # link and cycle statistics (bounded ring buffers, s)
+        self.telemetry_latency: collections.deque[float] = collections.deque(maxlen=100_000)
+        self.cycle_durations: collections.deque[float] = collections.deque(maxlen=10_000)
+        self.telemetry_received = 0
+        # live traffic view (issue 7): frames for the page on /ws/view (utm4d.liveview)
+        from .liveview import EventBus, LiveView
+
+        self.view_bus = EventBus()
+        self.live = LiveView(self)
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -560,10 +602,15 @@ class Hub:
     async def running(self):
         if self.journal is not None:
             await self.journal.open()
+            self.restore(await asyncio.to_thread(self.journal.restore))
         self._task = asyncio.create_task(self._monitor_loop(), name="utm4d-monitor")
+        view_task = asyncio.create_task(self.live.run(), name="utm4d-live-view")
         try:
             yield self
         finally:
+            view_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await view_task
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
@@ -588,6 +635,92 @@ class Hub:
                 next_t = time.monotonic()
                 delay = 0.0
             await asyncio.sleep(delay)
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Reload drones, plans, revision numbers, last telemetry and conflicts from the journal.
+
+        Restored drones have no link: they count as lost (monitored on their last plan shifted by
+        their last schedule offset, never revised) until they register again, which they do with
+        back-off; revision numbers continue from the highest journalled one.
+        """
+        if not state["drones"]:
+            return
+        if self.origin is None and state["origin"] is not None:
+            self.origin = Origin(**state["origin"])
+        for drone_id, r in state["drones"].items():
+            p = r["plan"]
+            d = Drone(
+                id=drone_id, priority=int(p["priority"]), max_speed=float(p["max_speed"]),
+                origin=Origin(**p["origin"]) if p["origin"] else None, epoch=float(p["epoch"]),
+                waypoints=np.asarray(p["waypoints"], dtype=float), revision=int(r["revision"]),
+                registered_at=float(p["recorded"]), reason=p["reason"], lost=True, restored=True,
+            )
+            d.hub_waypoints = self._to_hub(d, d.waypoints)
+            d.history = [
+                RevisionRecord(
+                    int(v["revision"]), float(v["recorded"]), v["acked"],
+                    None if v["acked"] is None else bool(1 if v["accepted"] is None else v["accepted"]), v["reason"],
+                )
+                for v in r["revisions"]
+            ]
+            t = r["telemetry"]
+            if t is not None:
+                pos = enu_to_frame(np.array([[t["x"], t["y"], t["z"]]]), d.origin, self.origin)[0]
+                d.sample = Sample(float(t["time"]) - self.t_ref, pos, np.array([t["vx"], t["vy"], t["vz"]]),
+                                  float(t["schedule_offset"]), int(t["revision"]))
+            self.drones[drone_id] = d
+        for c in state["conflicts"]:
+            res = c["resolution"] or {}
+            rec = ConflictRecord(
+                int(c["id"]), c["drone_a"], c["drone_b"], float(c["detected"]), float(c["updated"]),
+                float(c["time"]), float(c["distance"]), c["status"], list(res.get("revisions", [])),
+                int(res.get("cycles", 1)), continuous=res.get("between_waypoints"),
+            )
+            self.conflicts[rec.id] = rec
+            if rec.status in ("open", "unresolved"):
+                self._open[(rec.a, rec.b)] = rec.id
+        self._next_conflict = max(self._next_conflict, int(state["next_conflict"]))
+        log.info(
+            "restored from the journal: %d drones (%s), %d conflicts; waiting for the drones to reconnect",
+            len(state["drones"]), ", ".join(f"{k} r{v['revision']}" for k, v in state["drones"].items()),
+            len(state["conflicts"]),
+        )
+
+    def _event(self, kind: str, d: Drone, **detail: Any) -> None:
+        """A drone status change: kept for /traffic and /conflicts, journalled and logged."""
+        ev = {"time": time.time(), "drone": d.id, "kind": kind, **detail}
+        self.events.append(ev)
+        if self.journal is not None:
+            self.journal.record_event(ev["time"], d.id, kind, detail or None)
+        log.warning("drone %s %s%s", d.id, kind.replace("_", "-"),
+                    "".join(f", {k} {v:.2f}" if isinstance(v, float) else f", {k} {v}" for k, v in detail.items()))
+
+    def stats(self) -> dict[str, Any]:
+        """Link and monitoring figures: telemetry latency (hub receipt - sample time) and cycle time."""
+
+        def pct(xs: collections.deque[float]) -> dict[str, Any]:
+            a = np.fromiter(xs, dtype=float)
+            if a.size == 0:
+                return {"n": 0, "p50": None, "p99": None, "max": None}
+            p50, p99 = np.percentile(a, [50, 99])
+            return {"n": int(a.size), "p50": float(p50), "p99": float(p99), "max": float(a.max())}
+
+        return {
+            "time": time.time(),
+            "drones": len(self.drones),
+            "connected": sum(d.conn is not None for d in self.drones.values()),
+            "lost": sorted(d.id for d in self.drones.values() if d.lost),
+            "non_conforming": sorted(d.id for d in self.drones.values() if not d.conforming),
+            "cycles": self.cycles,
+            "cycle_s": pct(self.cycle_durations),
+            "telemetry_received": self.telemetry_received,
+            "telemetry_per_drone": {d.id: d.telemetry_count for d in self.drones.values()},
+            "telemetry_latency_s": pct(self.telemetry_latency),
+            "bad_messages": self.bad_messages,
+            "rejections": self.rejections,
+            "rate_limited": self.rate_limited,
+            "journal_errors": self.journal.errors if self.journal is not None else 0,
+        }
 
     # -- frames and clocks ---------------------------------------------------------------------
 
@@ -618,9 +751,18 @@ class Hub:
             return "unknown drone id or bad token"
         return None
 
-    def check_plan(self, plan: Plan) -> str | None:
-        """None if the hub can monitor this plan, else why not (max_speed too high for --cell)."""
+    def check_plan(self, plan: Plan, epoch: float | None = None) -> str | None:
+        """None if the hub can monitor this plan, else why not (max_speed too high for --cell; with
+        ``epoch`` (UNIX s of plan t = 0): plan already over, or starting absurdly far ahead)."""
         from .monitoring import cell_size
+
+        if epoch is not None:
+            now = time.time()
+            start, end = epoch + float(plan.waypoints[0, 3]), epoch + float(plan.waypoints[-1, 3])
+            if end < now - self.config.lost_after:
+                return f"bad plan: waypoints[-1].t: plan ended {now - end:.0f} s ago"
+            if start > now + self.config.max_plan_lead:
+                return f"bad plan: waypoints[0].t: plan starts in {start - now:.0f} s (max {self.config.max_plan_lead:g} s)"
 
         speeds = [d.max_speed for d in self.drones.values() if d.id != plan.id] + [plan.max_speed]
         try:
@@ -648,6 +790,8 @@ class Hub:
             history=old.history if old else [],
         )
         d.hub_waypoints = self._to_hub(d, d.waypoints)
+        if old is not None and (old.lost or old.restored):
+            self._event("reconnected", d, revision=d.revision, was_restored=old.restored)
         if old is not None and old.conn is not None and old.conn is not conn:
             log.warning("drone %s registered again from %s: closing its previous link %s", d.id, conn.peer, old.conn.peer)
             old.conn.closed.set()
@@ -669,10 +813,26 @@ class Hub:
             d.conn = None
             log.info("drone %s disconnected (%s)", d.id, conn.peer)
 
-    def telemetry(self, d: Drone, msg: m.Telemetry) -> None:
+    def telemetry(self, d: Drone, msg: m.Telemetry) -> m.Error | None:
+        """Take a sample; an :class:`m.Error` (sample dropped, state untouched) if it is not credible."""
+        now_unix = time.time()
+        if abs(msg.time - now_unix) > self.config.max_clock_skew:
+            return m.Error(code="schema", message=f"time: {msg.time - now_unix:+.1f} s from the hub clock "
+                           f"(max {self.config.max_clock_skew:g} s)", ref="telemetry")
+        if msg.revision > d.revision:
+            return m.Error(code="state", message=f"revision: {msg.revision} was never issued to {d.id} "
+                           f"(latest {d.revision})", ref="telemetry")
+        speed = math.sqrt(sum(v * v for v in msg.velocity))
+        if speed > max(3.0 * d.max_speed, d.max_speed + 10.0):
+            return m.Error(code="schema", message=f"velocity: {speed:.1f} m/s absurd for max_speed "
+                           f"{d.max_speed:g} m/s", ref="telemetry")
         t = msg.time - self.t_ref
         if d.sample is not None and t <= d.sample.time:
-            return  # out of order or duplicate: keep the newest
+            # replayed or out of order: keep the newest
+            return m.Error(code="state", message="time: not newer than the last sample (replayed or out of order)",
+                           ref="telemetry")
+        self.telemetry_latency.append(now_unix - msg.time)
+        self.telemetry_received += 1
         pos = enu_to_frame(np.asarray([msg.position], dtype=float), d.origin, self.origin)[0]
         d.sample = Sample(t, pos, np.asarray(msg.velocity, dtype=float), float(msg.schedule_offset), msg.revision)
         d.telemetry_count += 1
@@ -680,11 +840,14 @@ class Hub:
             self.journal.record_telemetry(
                 d.id, msg.time, list(msg.position), list(msg.velocity), msg.schedule_offset, msg.revision
             )
+        return None
 
     def ack(self, d: Drone, msg: m.Ack) -> m.Error | None:
         rec = next((r for r in d.history if r.revision == msg.revision), None)
         if rec is None:
             return m.Error(code="state", message=f"no revision {msg.revision} was sent to {d.id}", ref="ack")
+        if rec.acked_at is not None:
+            return m.Error(code="state", message=f"revision {msg.revision} already acked (replayed ack)", ref="ack")
         if rec.acked_at is None:
             rec.acked_at = time.time()
             rec.accepted = msg.accepted
@@ -693,10 +856,53 @@ class Hub:
                 f": {msg.detail}" if msg.detail else "",
             )
             if self.journal is not None:
-                self.journal.record_ack(d.id, msg.revision, rec.acked_at)
+                self.journal.record_ack(d.id, msg.revision, rec.acked_at, msg.accepted)
         return None
 
     # -- monitoring ------------------------------------------------------------------------------
+
+    def _update_status(self, now: float) -> None:
+        """Mark drones lost (link gone or silent past ``lost_after``) and check conformance.
+
+        Conformance: the last fresh sample against the plan shifted by the reported schedule offset;
+        off by more than ``conformance_distance`` m, or ``|schedule_offset|`` above
+        ``conformance_offset`` s, is non-conforming. A drone whose (shifted) plan is over is never lost.
+        """
+        cfg = self.config
+        for d in self.drones.values():
+            s = d.sample
+            offset = s.schedule_offset if s is not None else 0.0
+            over = float(d.hub_waypoints[-1, 3]) + offset < now + cfg.tau  # finished (within tau of the end)
+            last_heard = s.time if s is not None else d.registered_at - self.t_ref
+            # silence counts once the plan has started (before it a drone may be taking off, quiet)
+            started = float(d.hub_waypoints[0, 3]) + offset <= now
+            silent = started and now - max(last_heard, float(d.hub_waypoints[0, 3]) + offset) > cfg.lost_after
+            lost = not over and (d.conn is None or silent)
+            if lost != d.lost:
+                d.lost = lost
+                if not lost and d.conn is None:
+                    log.info("drone %s: plan over while lost", d.id)
+                elif lost:
+                    why = "link closed" if d.conn is None else f"silent {now - last_heard:.1f} s"
+                    self._event("lost", d, reason=why, schedule_offset=float(offset))
+                else:
+                    self._event("reconnected", d, revision=d.revision)
+            conforming = d.conforming
+            if s is not None and now - s.time <= cfg.telemetry_stale and not lost:
+                wp = d.hub_waypoints.copy()
+                wp[:, 3] += offset
+                if wp[0, 3] <= s.time <= wp[-1, 3]:
+                    d.deviation = s.position - position_at(wp, np.array([s.time]))[0]
+                    dist = float(np.linalg.norm(d.deviation))
+                    conforming = dist <= cfg.conformance_distance_m and abs(offset) <= cfg.conformance_offset_s
+                else:
+                    conforming, d.deviation = True, None
+            if conforming != d.conforming:
+                d.conforming = conforming
+                dist = float(np.linalg.norm(d.deviation)) if d.deviation is not None else 0.0
+                self._event("conforming" if conforming else "non_conforming", d, distance=dist,
+                            schedule_offset=float(offset), max_distance=cfg.conformance_distance_m,
+                            max_offset=cfg.conformance_offset_s)
 
     def _snapshot(self, now: float) -> list[DroneSnapshot]:
         snaps = []
@@ -705,24 +911,30 @@ class Hub:
             fresh = s is not None and now - s.time <= self.config.telemetry_stale
             anchor = None
             offset = 0.0
+            waypoints = d.hub_waypoints
             if s is not None and fresh:
                 dt = min(max(now - s.time, 0.0), self.config.tau)
                 anchor = s.position + s.velocity * dt
                 offset = s.schedule_offset
             elif s is not None:
                 offset = s.schedule_offset
-            snaps.append(
-                DroneSnapshot(d.id, d.priority, d.max_speed, d.hub_waypoints, offset, anchor, d.conn is not None)
-            )
+            if not d.conforming and d.deviation is not None and fresh:
+                # it is not where its plan says: estimate the plan carried along with its deviation
+                waypoints = d.hub_waypoints.copy()
+                waypoints[:, :3] += d.deviation
+            movable = d.conn is not None and not d.lost and d.conforming
+            snaps.append(DroneSnapshot(d.id, d.priority, d.max_speed, waypoints, offset, anchor, movable))
         return snaps
 
     async def cycle(self) -> CycleResult | None:
         """One monitoring cycle: compute in a worker thread, then apply (conflicts, revisions)."""
         now = self.now()
+        self._update_status(now)
         snaps = self._snapshot(now)
         revisions_before = {s.id: self.drones[s.id].revision for s in snaps}
         res = await asyncio.to_thread(monitoring_cycle, snaps, now, self.config)
         self.cycles += 1
+        self.cycle_durations.append(res.duration)
         now_unix = now + self.t_ref
         # conflicts: one open record per drone pair, closed when the pair is no longer detected
         seen: set[tuple[str, str]] = set()
@@ -763,9 +975,17 @@ class Hub:
         # revisions to the drones that had to move
         for k, wp_hub in res.revised.items():
             d = self.drones.get(snaps[k].id)
-            if d is None or d.revision != revisions_before[d.id] or d.conn is None:
-                continue  # re-registered or gone meanwhile: the next cycle decides again
-            self._issue_revision(d, wp_hub, [snaps[o].id for o in sorted(res.moved_pairs.get(k, ()))], by_pair, res)
+            if d is None or d.revision != revisions_before[d.id] or d.conn is None or d.lost or not d.conforming:
+                continue  # re-registered, gone or lost meanwhile (a lost drone is never revised)
+            self._outbox = []
+            try:
+                self._issue_revision(d, wp_hub, [snaps[o].id for o in sorted(res.moved_pairs.get(k, ()))], by_pair, res)
+                if self._outbox and self.journal is not None:
+                    await self.journal.flush()  # write-ahead: a revision a drone holds is in the journal
+                for conn, out in self._outbox:
+                    conn.send(out)
+            finally:
+                self._outbox = None
         for ia, ib, tm, dist in res.continuous:
             a, b = sorted((snaps[ia].id, snaps[ib].id))
             rec = by_pair.get((a, b))
@@ -832,10 +1052,13 @@ class Hub:
         if self.journal is not None:
             self.journal.record_plan(
                 d.id, revision, d.epoch, d.priority, d.max_speed, wp.tolist(),
-                d.origin.model_dump() if d.origin else None, "revision", d.reason,
+                d.origin.model_dump() if d.origin else None, "revision", d.reason, recorded=msg.issued_at,
             )
         assert d.conn is not None
-        d.conn.send(msg)
+        if getattr(self, "_outbox", None) is not None:
+            self._outbox.append((d.conn, msg))  # sent by cycle() once journalled
+        else:
+            d.conn.send(msg)
         log.info(
             "revision %d sent to %s (conflicts %s with %s)", revision, d.id,
             ",".join(str(r.conflict_id) for r in refs), ",".join(others),
@@ -870,6 +1093,10 @@ class Hub:
                     "velocity": s.velocity.tolist() if s else None,
                     "schedule_offset": s.schedule_offset if s else None,
                     "plan_end": d.epoch + float(d.waypoints[-1, 3]),
+                    "lost": d.lost,
+                    "conforming": d.conforming,
+                    "deviation": float(np.linalg.norm(d.deviation)) if d.deviation is not None else None,
+                    "telemetry_count": d.telemetry_count,
                 }
             )
         return {
@@ -883,6 +1110,7 @@ class Hub:
             "cycles": self.cycles,
             "last_cycle": self.last_cycle,
             "drones": drones,
+            "events": list(self.events)[-100:],
         }
 
     def plan_view(self, drone_id: str) -> dict[str, Any] | None:
@@ -923,6 +1151,10 @@ class DroneOut(BaseModel):
     velocity: list[float] | None
     schedule_offset: float | None
     plan_end: float
+    lost: bool = False
+    conforming: bool = True
+    deviation: float | None = None  # m from the offset-shifted plan at the last check
+    telemetry_count: int = 0
 
 
 class TrafficOut(BaseModel):
@@ -936,6 +1168,7 @@ class TrafficOut(BaseModel):
     cycles: int
     last_cycle: dict[str, Any]
     drones: list[DroneOut]
+    events: list[dict[str, Any]] = []  # drone status changes: lost, reconnected, non_conforming, conforming
 
 
 class ConflictOut(BaseModel):
@@ -953,6 +1186,8 @@ class ConflictOut(BaseModel):
 class ConflictsOut(BaseModel):
     current: list[ConflictOut]
     past: list[ConflictOut]
+    non_conforming: list[str] = []  # drones off their plan right now
+    events: list[dict[str, Any]] = []  # non_conforming / conforming / lost / reconnected events
 
 
 class PlanOut(BaseModel):
@@ -983,6 +1218,35 @@ def create_app(hub: Hub) -> FastAPI:
     )
     app.state.hub = hub
 
+    @app.middleware("http")
+    async def read_token_guard(request: Request, call_next: Any) -> Any:
+        """With ``read_token`` set, every HTTP route needs ``Authorization: Bearer <token>`` (or
+        ``?token=`` / ``?read_token=`` for a browser page), compared in constant time; except
+        /health (liveness) and the live page's static files (``/``, ``/static/*``: no data; the page's
+        data routes check the token themselves). The drone link is a WebSocket (not HTTP) and has its
+        own per-drone tokens."""
+        want = hub.config.read_token
+        path = request.url.path
+        if want and path not in ("/health", "/") and not path.startswith("/static/"):
+            auth = request.headers.get("authorization", "")
+            q = request.query_params
+            got = auth[7:] if auth[:7].lower() == "bearer " else q.get("token", q.get("read_token", ""))
+            if not hmac.compare_digest(want.encode(), got.encode()):
+                log.warning("read API %s %s from %s: missing or bad read token", request.method, request.url.path,
+                            request.client.host if request.client else "?")
+                return JSONResponse({"detail": "read token required"}, status_code=401,
+                                    headers={"WWW-Authenticate": "Bearer"})
+        return await call_next(request)
+
+    @app.get("/stats")
+    async def stats() -> dict[str, Any]:
+        """Link and monitoring figures: telemetry latency and monitoring cycle time percentiles (s),
+        telemetry received per drone, bad / rate-limited frames, lost and non-conforming drones."""
+        return hub.stats()
+    from .liveview import add_routes
+
+    add_routes(app, hub)  # the live page: GET /, /static/*, WebSocket /ws/view, GET /replay[/{set}]
+
     @app.get("/traffic", response_model=TrafficOut)
     async def traffic() -> dict[str, Any]:
         """Drones, their last reported state and plan revisions, and the last monitoring cycle."""
@@ -995,6 +1259,8 @@ def create_app(hub: Hub) -> FastAPI:
         return {
             "current": [c for c in recs if c["status"] in ("open", "unresolved")],
             "past": [c for c in recs if c["status"] not in ("open", "unresolved")],
+            "non_conforming": sorted(d.id for d in hub.drones.values() if not d.conforming),
+            "events": list(hub.events)[-100:],
         }
 
     @app.get("/plans/{drone_id}", response_model=PlanOut)
@@ -1059,7 +1325,7 @@ async def _drone_link(hub: Hub, ws: WebSocket) -> None:
                 reason = f"bad plan: {e}"
                 log.warning("drone link %s: register as %s rejected: %s", peer, msg.id, e)
             else:
-                reason = hub.check_plan(plan)
+                reason = hub.check_plan(plan, msg.epoch)
                 if reason is not None:
                     log.warning("drone link %s: register as %s rejected: %s", peer, msg.id, reason)
         if reason is not None or plan is None:
@@ -1068,6 +1334,8 @@ async def _drone_link(hub: Hub, ws: WebSocket) -> None:
             return
         conn.drone_id = msg.id
         d = hub.register(msg, plan, conn)
+        if hub.journal is not None:
+            await hub.journal.flush()  # write-ahead: an accepted plan is in the journal
         await ws.send_text(
             m.dump(
                 m.Accepted(
@@ -1101,6 +1369,8 @@ def _is_disconnect(e: BaseException) -> bool:
 
 
 async def _receive_loop(hub: Hub, conn: Connection, drone_id: str) -> None:
+    rate, burst = hub.config.rate_limit, float(hub.config.rate_burst)
+    bucket, last, dropped = burst, time.monotonic(), 0
     while True:
         text = await _receive_text(conn.ws)
         if text is None:
@@ -1108,6 +1378,25 @@ async def _receive_loop(hub: Hub, conn: Connection, drone_id: str) -> None:
         d = hub.drones.get(drone_id)
         if d is None or d.conn is not conn:
             return  # superseded by a newer registration
+        now = time.monotonic()
+        bucket, last = min(burst, bucket + (now - last) * rate), now
+        if bucket < 1.0:  # flood: drop the frame; a sustained flood closes the link
+            hub.rate_limited += 1
+            dropped += 1
+            if dropped == 1:
+                log.warning("drone link %s (%s): over %g frames/s, dropping", conn.peer, drone_id, rate)
+                conn.send(m.Error(code="rate_limited", message=f"over {rate:g} frames/s: frames dropped"))
+            if dropped >= burst:
+                log.warning("drone link %s (%s): flood of %d frames dropped, closing", conn.peer, drone_id, dropped)
+                deadline = time.monotonic() + 1.0  # let the sender deliver the rate_limited error first
+                while not conn.queue.empty() and time.monotonic() < deadline:
+                    await asyncio.sleep(0.01)
+                await asyncio.sleep(0.01)
+                await conn.ws.close(code=1008)
+                return
+            continue
+        bucket -= 1.0
+        dropped = 0
         try:
             msg = m.parse_drone_message(text)
         except m.ProtocolError as e:
@@ -1121,7 +1410,11 @@ async def _receive_loop(hub: Hub, conn: Connection, drone_id: str) -> None:
                 log.warning("drone link %s (%s): telemetry for %r refused", conn.peer, drone_id, msg.id)
                 conn.send(m.Error(code="forbidden", message="telemetry only for the registered drone", ref="telemetry"))
                 continue
-            hub.telemetry(d, msg)
+            err = hub.telemetry(d, msg)
+            if err is not None:
+                hub.bad_messages += 1
+                log.warning("drone link %s (%s): telemetry refused: %s", conn.peer, drone_id, err.message)
+                conn.send(err)
         elif isinstance(msg, m.Ack):
             err = hub.ack(d, msg)
             if err is not None:

@@ -58,6 +58,12 @@ CREATE TABLE IF NOT EXISTS telemetry (
     revision        INTEGER NOT NULL
 );
 CREATE INDEX IF NOT EXISTS telemetry_drone_time ON telemetry (drone_id, time);
+CREATE TABLE IF NOT EXISTS events (
+    time      REAL NOT NULL,  -- UNIX s
+    drone_id  TEXT NOT NULL,
+    kind      TEXT NOT NULL,  -- lost | reconnected | non_conforming | conforming
+    detail    TEXT            -- JSON
+);
 """
 
 _STOP = object()
@@ -73,6 +79,8 @@ class Journal:
         self._thread: threading.Thread | None = None
         self._last_telemetry: dict[str, float] = {}
         self._pending = 0
+        self._queued = 0  # rows queued so far (FIFO: rows are committed in this order)
+        self._done = 0  # rows committed (or failed) so far
         self._lock = threading.Lock()
         self._drained = threading.Condition(self._lock)
         self.errors = 0
@@ -110,6 +118,9 @@ class Journal:
         con = self._connect()
         try:
             con.executescript(SCHEMA)
+            cols = {r[1] for r in con.execute("PRAGMA table_info(plans)")}
+            if "accepted" not in cols:  # journals written before issue 6
+                con.execute("ALTER TABLE plans ADD COLUMN accepted INTEGER")  # 1 / 0 / NULL (no ack yet)
             con.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
         finally:
             con.close()
@@ -119,6 +130,7 @@ class Journal:
     def _put(self, sql: str, args: tuple[Any, ...]) -> None:
         with self._lock:
             self._pending += 1
+            self._queued += 1
         self._queue.put((sql, args))
 
     def record_plan(
@@ -132,14 +144,16 @@ class Journal:
         origin: dict[str, float] | None,
         source: str,
         reason: dict[str, Any] | None = None,
+        recorded: float | None = None,
     ) -> None:
+        """``recorded``: UNIX s (default now); the hub passes a revision's ``issued_at``."""
         self._put(
             "INSERT OR REPLACE INTO plans (drone_id, revision, recorded, epoch, priority, max_speed, origin,"
             " waypoints, source, reason) VALUES (?,?,?,?,?,?,?,?,?,?)",
             (
                 drone_id,
                 int(revision),
-                time.time(),
+                time.time() if recorded is None else float(recorded),
                 float(epoch),
                 int(priority),
                 float(max_speed),
@@ -150,10 +164,17 @@ class Journal:
             ),
         )
 
-    def record_ack(self, drone_id: str, revision: int, when: float) -> None:
+    def record_ack(self, drone_id: str, revision: int, when: float, accepted: bool = True) -> None:
         self._put(
-            "UPDATE plans SET acked = ? WHERE drone_id = ? AND revision = ? AND source = 'revision'",
-            (float(when), drone_id, int(revision)),
+            "UPDATE plans SET acked = ?, accepted = ? WHERE drone_id = ? AND revision = ? AND source = 'revision'",
+            (float(when), int(bool(accepted)), drone_id, int(revision)),
+        )
+
+    def record_event(self, when: float, drone_id: str, kind: str, detail: dict[str, Any] | None = None) -> None:
+        """A drone status change (lost, reconnected, non_conforming, conforming)."""
+        self._put(
+            "INSERT INTO events VALUES (?,?,?,?)",
+            (float(when), drone_id, kind, json.dumps(detail) if detail is not None else None),
         )
 
     def record_conflict(
@@ -209,11 +230,17 @@ class Journal:
 
     async def flush(self) -> None:
         """Wait until every row queued so far is committed."""
-        await asyncio.to_thread(self._wait_drained)
+        with self._lock:
+            target = self._queued
+        await asyncio.to_thread(self._wait_drained, target)
 
-    def _wait_drained(self) -> None:
+    def _wait_drained(self, target: int | None = None) -> None:
+        """Block until the first ``target`` rows queued (default: all so far) are committed; rows
+        queued meanwhile by others do not make the wait longer."""
         with self._drained:
-            while self._pending > 0 and self._thread is not None:
+            if target is None:
+                target = self._queued
+            while self._done < target and self._thread is not None:
                 self._drained.wait(0.1)
 
     # -- the writer thread ---------------------------------------------------------------------
@@ -235,6 +262,7 @@ class Journal:
                     self._commit(con, rows)
                     with self._drained:
                         self._pending -= len(rows)
+                        self._done += len(rows)
                         self._drained.notify_all()
         finally:
             con.close()
@@ -282,3 +310,46 @@ class Journal:
 
     def telemetry(self, drone_id: str) -> list[dict[str, Any]]:
         return self.query("SELECT * FROM telemetry WHERE drone_id = ? ORDER BY time", (drone_id,))
+
+    def events(self) -> list[dict[str, Any]]:
+        rows = self.query("SELECT * FROM events ORDER BY time, rowid")
+        for r in rows:
+            if r["detail"] is not None:
+                r["detail"] = json.loads(r["detail"])
+        return rows
+
+    def restore(self) -> dict[str, Any]:
+        """What a restarted hub needs (blocking; the hub calls it at start through a thread).
+
+        ``drones``: per drone id, ``plan`` (the row recorded last: the plan the hub held), ``revision``
+        (the highest revision journalled: numbering stays monotonic), ``revisions`` (the revision rows,
+        oldest first) and ``telemetry`` (the last kept sample or None); ``conflicts`` (all rows);
+        ``origin`` (the hub frame: the origin of the first plan journalled with one, or None);
+        ``next_conflict`` (first free conflict id).
+        """
+        if not Path(self.path).exists() and self.path != ":memory:":
+            return {"drones": {}, "conflicts": [], "origin": None, "next_conflict": 1}
+        plans = self.plans()
+        drones: dict[str, dict[str, Any]] = {}
+        origin = None
+        for r in plans:
+            if origin is None and r["origin"] is not None:
+                origin = r["origin"]
+            d = drones.setdefault(r["drone_id"], {"revision": 0, "revisions": [], "telemetry": None})
+            d["plan"] = r
+            d["revision"] = max(d["revision"], int(r["revision"]))
+            if r["source"] == "revision":
+                d["revisions"].append(r)
+        for t in self.query(
+            "SELECT t.* FROM telemetry t JOIN (SELECT drone_id, MAX(time) AS m FROM telemetry GROUP BY drone_id) l"
+            " ON t.drone_id = l.drone_id AND t.time = l.m"
+        ):
+            if t["drone_id"] in drones:
+                drones[t["drone_id"]]["telemetry"] = t
+        conflicts = self.conflicts()
+        return {
+            "drones": drones,
+            "conflicts": conflicts,
+            "origin": origin,
+            "next_conflict": max((c["id"] for c in conflicts), default=0) + 1,
+        }

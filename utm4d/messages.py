@@ -23,10 +23,19 @@ from .plans import ID_PATTERN, Origin, Plan, plan_from_dict
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB: a 10 000-waypoint plan is ~0.5 MB of JSON
 MAX_WAYPOINTS = 10_000
+# Absurd-value bounds (issue 6): anything outside is refused with a `schema` error before it reaches
+# the hub's state. ENU coordinates and plan times beyond these are nonsense for a U-space flight.
+MAX_COORD = 1.0e6  # m from the plan's origin (1000 km)
+MAX_PLAN_TIME = 1.0e6  # s of plan time (~11.6 days)
+MAX_SPEED = 300.0  # m/s, for max_speed and each velocity component
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
-Waypoint = Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)]
+Coord = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_COORD, le=MAX_COORD)]
+Speed = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_SPEED, le=MAX_SPEED)]
+Vec3 = Annotated[list[Coord], Field(min_length=3, max_length=3)]
+Velocity = Annotated[list[Speed], Field(min_length=3, max_length=3)]
+Waypoint = Annotated[list[Coord], Field(min_length=4, max_length=4)]  # MAX_PLAN_TIME == MAX_COORD
+UnixTime = Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=1.0e10)]  # s
 DroneId = Annotated[str, Field(min_length=1, max_length=64, pattern=ID_PATTERN.pattern)]
 Revision = Annotated[int, Field(ge=0, le=2**53)]
 
@@ -41,7 +50,7 @@ class PlanBody(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     priority: int = Field(default=0, ge=-(2**31), le=2**31 - 1)
-    max_speed: FiniteFloat = Field(gt=0)
+    max_speed: FiniteFloat = Field(gt=0, le=MAX_SPEED)
     origin: Origin | None = None
     waypoints: Annotated[list[Waypoint], Field(min_length=2, max_length=MAX_WAYPOINTS)]
 
@@ -81,7 +90,7 @@ class Register(_Msg):
     type: Literal["register"] = "register"
     id: DroneId
     token: Annotated[str, Field(min_length=1, max_length=256)]
-    epoch: FiniteFloat
+    epoch: UnixTime
     plan: PlanBody
     revision: Revision = 0
 
@@ -90,10 +99,10 @@ class Telemetry(_Msg):
     """A state sample, sent at >= 2 Hz. ``schedule_offset`` s: > 0 = behind schedule (late)."""
 
     type: Literal["telemetry"] = "telemetry"
-    time: FiniteFloat  # UNIX s of the sample
+    time: UnixTime  # UNIX s of the sample
     position: Vec3  # ENU m, plan frame
-    velocity: Vec3  # ENU m/s
-    schedule_offset: FiniteFloat = 0.0  # s
+    velocity: Velocity  # ENU m/s
+    schedule_offset: Annotated[float, Field(allow_inf_nan=False, ge=-MAX_PLAN_TIME, le=MAX_PLAN_TIME)] = 0.0  # s
     revision: Revision = 0  # plan revision in use
     id: DroneId | None = None  # optional; if given it must be the registered id
 
@@ -111,7 +120,9 @@ class Error(_Msg):
     """Either direction: something in a received message was wrong. ``ref``: its type, if known."""
 
     type: Literal["error"] = "error"
-    code: Literal["malformed", "schema", "version", "unauthorized", "forbidden", "bad_plan", "state", "internal"]
+    code: Literal[
+        "malformed", "schema", "version", "unauthorized", "forbidden", "bad_plan", "state", "rate_limited", "internal"
+    ]
     message: Annotated[str, Field(max_length=1000)]
     ref: str | None = None
 

@@ -1,0 +1,235 @@
+"""Hub load test (issue 6): N simulated drone links sending telemetry while monitoring runs every tau.
+
+``python -m utm4d.loadtest [--drones 200] [--duration 30] [--rate 2] [--tau 1] [--delta 10]`` starts
+the real ``utm4d serve`` as a subprocess on a free loopback port (own temporary tokens file and
+journal), connects ``--drones`` plain WebSocket clients (register, then telemetry at ``--rate`` Hz
+along their plan, revisions applied and acked), runs for ``--duration`` s and prints one JSON object:
+
+- ``monitoring_cycle_s``: p50 / p99 / max compute time of the hub's monitoring cycles (from the
+  hub's ``GET /stats``), and the number of cycles against ``duration / tau``;
+- ``telemetry_latency_s``: p50 / p99 / max of hub receipt time minus the sample's ``time`` (same
+  host clock), as measured by the hub;
+- ``telemetry_sent`` / ``telemetry_received`` / ``messages_lost`` (sent by the clients minus taken
+  by the hub, per drone; must be 0), errors and revisions received by the clients.
+
+Loopback only; bounded by ``--duration``. The plans: straight 5 m/s legs with random headings in a
+1 km square (seeded), several pairs crossing so that the hub also resolves conflicts under load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import messages as m
+from .hub_client import drone_link_url
+from .plans import position_at
+
+
+def make_plans(n: int, duration: float, tau: float, seed: int = 0, side: float = 1000.0) -> list[dict[str, Any]]:
+    """``n`` plan bodies (link form): straight 5 m/s legs sampled every tau, random start and heading."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, duration + tau / 2, tau)
+    plans = []
+    for k in range(n):
+        start = rng.uniform(0, side, 2)
+        heading = rng.uniform(0, 2 * np.pi)
+        v = 5.0 * np.array([np.cos(heading), np.sin(heading)])
+        z = float(rng.choice([30.0, 40.0]))
+        xy = start + v * t[:, None]
+        wp = np.column_stack([xy, np.full_like(t, z), t])
+        plans.append({"id": f"load{k:03d}", "priority": int(k % 3), "max_speed": 8.0, "waypoints": wp.tolist()})
+    return plans
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _write_tokens(path: Path, ids: list[str]) -> dict[str, str]:
+    import secrets
+
+    tokens = {i: secrets.token_urlsafe(18) for i in ids}
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write("".join(f"{k}: {v}\n" for k, v in tokens.items()))
+    return tokens
+
+
+class SimLink:
+    """One simulated drone: register, telemetry at `rate` Hz along its current plan, ack revisions."""
+
+    def __init__(self, url: str, body: dict[str, Any], token: str, epoch: float, rate: float):
+        self.url, self.body, self.token, self.epoch, self.rate = url, body, token, epoch, rate
+        self.id = body["id"]
+        self.waypoints = np.asarray(body["waypoints"], dtype=float)
+        self.revision = 0
+        self.sent = 0
+        self.errors: list[str] = []
+        self.revisions = 0
+        self.accepted = asyncio.Event()
+
+    async def run(self, stop: asyncio.Event, phase: float) -> None:
+        from websockets.asyncio.client import connect
+
+        plan = {k: v for k, v in self.body.items() if k != "id"}
+        async with connect(drone_link_url(self.url), max_size=m.MAX_MESSAGE_BYTES, open_timeout=30) as ws:
+            await ws.send(json.dumps({"v": 1, "type": "register", "id": self.id, "token": self.token,
+                                      "epoch": self.epoch, "plan": plan, "revision": 0}))
+            reply = m.parse_hub_message(await asyncio.wait_for(ws.recv(), 30))
+            if not isinstance(reply, m.Accepted):
+                raise RuntimeError(f"{self.id}: not accepted: {reply}")
+            self.accepted.set()
+            receiver = asyncio.create_task(self._receive(ws))
+            try:
+                await asyncio.sleep(phase)
+                period = 1.0 / self.rate
+                next_t = time.monotonic()
+                while not stop.is_set():
+                    now = time.time()
+                    p = position_at(self.waypoints, np.array([now - self.epoch]))[0]
+                    await ws.send(json.dumps({"v": 1, "type": "telemetry", "time": now, "position": p.tolist(),
+                                              "velocity": [0.0, 0.0, 0.0], "schedule_offset": 0.0,
+                                              "revision": self.revision}))
+                    self.sent += 1
+                    next_t += period
+                    await asyncio.sleep(max(next_t - time.monotonic(), 0.0))
+            finally:
+                receiver.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await receiver
+
+    async def _receive(self, ws: Any) -> None:
+        async for text in ws:
+            msg = m.parse_hub_message(text)
+            if isinstance(msg, m.PlanRevision):
+                if msg.revision > self.revision:
+                    self.waypoints = np.asarray(msg.waypoints, dtype=float)
+                    self.revision = msg.revision
+                    self.revisions += 1
+                await ws.send(m.dump(m.Ack(revision=msg.revision, accepted=msg.revision == self.revision)))
+            elif isinstance(msg, m.Error):
+                self.errors.append(f"{msg.code}: {msg.message}")
+
+
+async def run_load(
+    drones: int = 200, duration: float = 30.0, rate: float = 2.0, tau: float = 1.0, delta: float = 10.0,
+    seed: int = 0, workdir: str | Path | None = None,
+) -> dict[str, Any]:
+    """Run the load test against a fresh ``utm4d serve`` subprocess; the figures as a dict."""
+    import httpx
+
+    with tempfile.TemporaryDirectory(prefix="utm4d-load-") as tmp:
+        work = Path(workdir) if workdir is not None else Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        plans = make_plans(drones, duration + 30.0, tau, seed)
+        tokens = _write_tokens(work / "tokens.yaml", [p["id"] for p in plans])
+        port = _free_port()
+        url = f"http://127.0.0.1:{port}"
+        cmd = [sys.executable, "-m", "utm4d.cli", "serve", "--port", str(port), "--tokens", str(work / "tokens.yaml"),
+               "--db", str(work / "hub.sqlite"), "--tau", str(tau), "--delta", str(delta), "--horizon", "30",
+               "--lost-after", str(max(3.0, 4.0 / rate)), "--log-level", "warning"]
+        log = open(work / "serve.log", "w")
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log)
+        try:
+            async with httpx.AsyncClient(base_url=url, timeout=10) as http:
+                t0 = time.monotonic()
+                while True:
+                    if proc.poll() is not None:
+                        raise RuntimeError(f"utm4d serve exited: {(work / 'serve.log').read_text()[-2000:]}")
+                    with contextlib.suppress(httpx.HTTPError):
+                        if (await http.get("/health")).status_code == 200:
+                            break
+                    if time.monotonic() - t0 > 30:
+                        raise RuntimeError("utm4d serve did not start within 30 s")
+                    await asyncio.sleep(0.1)
+                epoch = time.time() + 2.0
+                links = [SimLink(url, p, tokens[p["id"]], epoch, rate) for p in plans]
+                stop = asyncio.Event()
+                rnd = random.Random(seed)
+                tasks = [asyncio.create_task(ln.run(stop, rnd.uniform(0, 1.0 / rate))) for ln in links]
+                try:
+                    ready = asyncio.gather(*(ln.accepted.wait() for ln in links))
+                    await asyncio.wait_for(asyncio.shield(ready), 60)
+                    started = time.monotonic()
+                    stats0 = (await http.get("/stats")).json()
+                    await asyncio.sleep(duration)
+                finally:
+                    stop.set()
+                    results = await asyncio.gather(*tasks, return_exceptions=True)
+                elapsed = time.monotonic() - started
+                await asyncio.sleep(1.0)  # let the last frames land
+                stats = (await http.get("/stats")).json()
+        finally:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
+            log.close()
+        failures = [f"{ln.id}: {type(r).__name__}: {r}" for ln, r in zip(links, results) if isinstance(r, BaseException)]
+        per = stats["telemetry_per_drone"]
+        lost = {ln.id: ln.sent - per.get(ln.id, 0) for ln in links if ln.sent != per.get(ln.id, 0)}
+        sent = sum(ln.sent for ln in links)
+        return {
+            "drones": drones,
+            "duration_s": round(elapsed, 2),
+            "rate_hz": rate,
+            "tau_s": tau,
+            "safety_distance_m": delta,
+            "monitoring_cycle_s": stats["cycle_s"],
+            "cycles": stats["cycles"] - stats0["cycles"],
+            "cycles_expected": round(elapsed / tau, 1),
+            "telemetry_latency_s": stats["telemetry_latency_s"],
+            "telemetry_sent": sent,
+            "telemetry_received": sum(per.get(ln.id, 0) for ln in links),
+            "messages_lost": sum(lost.values()),
+            "lost_by_drone": lost,
+            "client_errors": sum(len(ln.errors) for ln in links),
+            "client_error_samples": [e for ln in links for e in ln.errors][:5],
+            "client_failures": failures[:5],
+            "revisions_received": sum(ln.revisions for ln in links),
+            "hub_bad_messages": stats["bad_messages"],
+            "hub_rate_limited": stats["rate_limited"],
+            "journal_errors": stats["journal_errors"],
+        }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m utm4d.loadtest", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--drones", type=int, default=200)
+    ap.add_argument("--duration", type=float, default=30.0, help="s of load after all drones registered")
+    ap.add_argument("--rate", type=float, default=2.0, help="telemetry Hz per drone")
+    ap.add_argument("--tau", type=float, default=1.0, help="hub monitoring period, s")
+    ap.add_argument("--delta", type=float, default=10.0, help="safety distance, m")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    for name, v in (("--drones", args.drones), ("--duration", args.duration), ("--rate", args.rate),
+                    ("--tau", args.tau), ("--delta", args.delta)):
+        if not v > 0:
+            print(f"utm4d.loadtest: {name}: bad value {v!r}", file=sys.stderr)
+            return 2
+    res = asyncio.run(run_load(args.drones, args.duration, args.rate, args.tau, args.delta, args.seed))
+    print(json.dumps(res, indent=2))
+    return 0 if res["messages_lost"] == 0 and not res["client_failures"] else 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
