@@ -268,8 +268,15 @@ def test_cycle_moves_only_connected_lower_priority_drones():
     due = new[:, 3] < -0.5 + cfg.freeze_s
     np.testing.assert_allclose(position_at(new, new[due, 3]), position_at(lo.waypoints, new[due, 3]))
     assert res.continuous == []  # nothing below delta between the waypoints either
-    # a disconnected drone cannot hear a revision: it is not moved, and the other one has priority
+    # a disconnected drone cannot hear a revision: it is never moved, so the connected one moves
+    # even though its own priority is higher
     snaps[1].movable = False
+    res = monitoring_cycle(snaps, -0.5, cfg)
+    assert res.events and list(res.revised) == [0] and res.unresolved == []
+    d = np.linalg.norm(position_at(res.revised[0], t) - position_at(lo.waypoints, t), axis=1)
+    assert d.min() >= DELTA + MARGIN - 0.05
+    # neither can hear a revision: reported, nothing sent
+    snaps[0].movable = False
     res = monitoring_cycle(snaps, -0.5, cfg)
     assert res.events and res.revised == {} and res.unresolved == [(0, 1)]
 

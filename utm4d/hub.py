@@ -365,6 +365,9 @@ def _pair_events(traffic: Traffic, pairs: np.ndarray) -> list[PairEvent]:
     ]
 
 
+_UNHEARD_PRIORITY = 2**62  # effective priority of a drone that cannot receive revisions
+
+
 def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) -> CycleResult:
     """One monitoring + deconfliction cycle over the drones' estimated trajectories (pure numeric)."""
     t0 = time.perf_counter()
@@ -382,7 +385,9 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) ->
         return empty
     traffic = Traffic.from_arrays(
         [drones[k].id for k in active],
-        [drones[k].priority for k in active],
+        # A drone that cannot hear a revision (lost, or not connected) outranks every other: the
+        # connected drones are the ones that can still be moved, whatever their own priority.
+        [drones[k].priority if drones[k].movable else _UNHEARD_PRIORITY for k in active],
         [drones[k].max_speed for k in active],
         [est[k] for k in active],
     )
