@@ -134,8 +134,9 @@ def test_plan_swap_to_a_revision_only_changes_what_the_schedule_needs():
         assert abs(g.s - f.s) < 0.5
         if g.s > 39.0:  # at the changed leg (constant is ~2.5 s late, still on the unchanged part)
             assert after[1] > 0.3  # it turns towards the pushed waypoint (37 deg off the old track)
-        if name == "feedforward":
-            # reacts to the cross-track error of the position predicted 0.7 s ahead (1.2 m here)
+        if name in ("feedforward", "predictive"):
+            # reacts to the cross-track error of the position predicted ahead (1.2 m here); has
+            # internal state (integral / observer), so not identical to a fresh follower
             assert np.linalg.norm(after - before) < 3.5
             continue
         # exactly what a follower started on the revision from this state commands

@@ -104,6 +104,104 @@ def test_feedforward_is_stable_on_faster_vehicles(vehicle, drag):
     assert abs(m["finish_time"] - p.waypoints[-1, 3]) < 1.5
 
 
+def test_identified_response_matches_the_predictive_model():
+    """The predictive follower's PX4 model is what a FOPDT fit of the model's step gives."""
+    from utm4d.follower import RESPONSE_MODELS, identify_response
+    from utm4d.vehicle_model import step_response
+
+    th, tau, g = identify_response(*step_response("x", 2.0, 2.5), 2.0, t_max=1.5)
+    px4 = RESPONSE_MODELS[0]
+    assert px4.name == "px4"
+    assert 0.3 <= th <= 0.45 and abs(px4.dead_time[0] - th) < 0.05
+    assert 0.75 <= g <= 0.9 and abs(px4.gain[0] - g) < 0.1
+    assert 0.3 <= tau <= 0.6 <= px4.tau[0]  # the law's tau is deliberately slower (robustness)
+    thz, tauz, gz = identify_response(*step_response("z", 1.0, 2.0), 1.0, t_max=1.5)
+    assert abs(px4.dead_time[1] - thz) < 0.05 and abs(px4.tau[1] - tauz) < 0.05
+
+
+def test_predictive_meets_the_issue_space_goal_and_beats_the_others():
+    p = plan("single")
+    pr = metrics(simulate(p.waypoints, p.max_speed, "predictive"), p.waypoints)
+    ff = metrics(simulate(p.waypoints, p.max_speed, "feedforward"), p.waypoints)
+    ca = metrics(simulate(p.waypoints, p.max_speed, "carrot"), p.waypoints)
+    assert pr["space_error"]["mean"] <= 0.06  # issue goal (half the real-PX4 carrot's 0.117 m)
+    # the paper's Table 1 (Gazebo, PX4 v1.7.3): space mean 0.036 / max 0.129 m (seeds 0-4 here:
+    # mean 0.030-0.033, max 0.09-0.13 m)
+    assert pr["space_error"]["mean"] <= 0.036 and pr["space_error"]["max"] <= 0.129
+    assert pr["space_error"]["mean"] < 0.6 * ff["space_error"]["mean"]
+    assert pr["space_error"]["max"] < ca["space_error"]["max"]
+    assert pr["time_error"]["mean"] < ca["time_error"]["mean"]
+    # the whole-plan time error mean is set by the start from rest (see the issue-3 notes); once
+    # on schedule it stays within hundredths of a second
+    assert pr["time_error_after_catch_up"]["mean"] <= 0.02
+    assert abs(pr["finish_time"] - 37.5) < 0.2
+
+
+def test_predictive_is_stable_on_an_instant_vehicle():
+    """The internal lag model must not make an instant vehicle oscillate: it is detected and gets
+    its own gains."""
+    p = plan("turn_climb")
+    log = simulate(p.waypoints, p.max_speed, "predictive", vehicle="ideal")
+    m = metrics(log, p.waypoints)
+    assert m["time_error_after_catch_up"]["mean"] < 0.05
+    assert m["space_error"]["mean"] < 0.1  # an oscillating follower: 0.4 m and more
+    assert abs(m["finish_time"] - p.waypoints[-1, 3]) < 0.5
+    # no sustained oscillation of the command on the level first leg (x east, 5-15 s)
+    leg = (log.t > 5.0) & (log.t < 15.0)
+    assert np.ptp(log.cmd[leg, 0]) < 2.5 and np.std(log.cmd[leg, 1]) < 0.5
+
+
+@pytest.mark.parametrize("name,seed", [("mixed_speed", 0), ("turn_climb", 3)])
+def test_predictive_is_stable_on_the_low_drag_variant(name, seed):
+    """SIH_KDV 0.2 (lightly damped, 2-9 % overshoot): no limit cycle on the slow legs (an unbounded
+    correction gave a 0.2-0.4 s along-track time error or 0.5 m of space error here)."""
+    from dataclasses import replace
+
+    from utm4d.vehicle_model import PX4Params
+
+    p = plan(name)
+    par = replace(PX4Params(), SIH_KDV=0.2)
+    log = simulate(p.waypoints, p.max_speed, "predictive", params=par, seed=seed)
+    m = metrics(log, p.waypoints)
+    # unbounded (before): mixed_speed seed 0 time 0.23 s; turn_climb seed 3 space 0.54 / 3.2 m
+    assert m["time_error_after_catch_up"]["mean"] < 0.06  # feedforward: 0.05-0.08 s here
+    assert m["space_error"]["mean"] < 0.1
+    assert m["space_error"]["max"] < 1.0
+
+
+@pytest.mark.parametrize("name,wind,noise", [("turn_climb", 3.0, 0.0), ("uav2", 0.0, 0.3),
+                                              ("single", 3.0, 0.3)])
+def test_predictive_under_wind_and_gnss_noise(name, wind, noise):
+    """Wind pushes it sideways while it catches up, GNSS noise shakes the observer: it must keep
+    moving along and keep the schedule (a cross-track correction that took the whole speed cap
+    once stalled it 3 m off the track, never arriving)."""
+    p = plan(name)
+    pr = metrics(simulate(p.waypoints, p.max_speed, "predictive", wind_mps=wind, noise_m=noise),
+                 p.waypoints)
+    ff = metrics(simulate(p.waypoints, p.max_speed, "feedforward", wind_mps=wind, noise_m=noise),
+                 p.waypoints)
+    assert pr["finish_time"] is not None and abs(pr["finish_time"] - p.waypoints[-1, 3]) < 0.3
+    assert pr["space_error"]["mean"] < ff["space_error"]["mean"]
+    assert pr["time_error"]["mean"] < ff["time_error"]["mean"] + 0.1
+
+
+def test_predictive_switches_to_the_instant_model_only_on_an_instant_vehicle():
+    from utm4d.follower import make_follower
+    from utm4d.vehicle_model import VehicleModel
+
+    p = plan("single")
+    for ideal, expected in ((False, "px4"), (True, "ideal")):
+        f = make_follower("predictive", p.waypoints, p.max_speed)
+        m = VehicleModel(position=tuple(p.waypoints[0, :3]), seed=1, ideal=ideal)
+        seen = set()
+        for k in range(200):  # 10 s at 20 Hz
+            v = f.command(k * 0.05, m.measured_position(), m.measured_velocity())
+            m.step(0.05, velocity_sp=v)
+            if k >= 40:
+                seen.add(f.model)
+        assert seen == {expected}
+
+
 def test_constant_speed_accumulates_time_error_on_mixed_speeds_carrot_does_not():
     p = plan("mixed_speed")
     ca = metrics(simulate(p.waypoints, p.max_speed, "carrot"), p.waypoints)

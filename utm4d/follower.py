@@ -7,10 +7,21 @@
                   along-track (schedule) and cross-track errors, all evaluated on the state
                   *predicted* one response lag ahead (a Smith-predictor-like compensation of the
                   PX4 velocity loop's dead time and lag, which otherwise makes any feedback late).
+* ``predictive``  beyond the paper, the default: a model-predictive follower. A small internal model
+                  of PX4's closed-loop velocity response (first order + dead time, identified once
+                  from ``vehicle_model.step_response``) predicts the state one dead time ahead from
+                  the commands already sent, an input-disturbance observer on that model estimates
+                  the velocity shortfall (drag creep, wind, turbulence), and a first-order-inverting
+                  law tracks the schedule at the predicted time. A bank of models (PX4, instant) is
+                  scored online on its one-step velocity predictions, so an instant vehicle
+                  (``--vehicle ideal``) switches to gains designed for it instead of oscillating.
+                  Its feedback part is bounded (0.5 m/s) except to catch up, which keeps PX4's
+                  acceleration and jerk limits out of play (they caused a limit cycle on the
+                  lightly damped low-drag variant, SIH_KDV 0.2).
 * ``constant``    the classical 3D follower (the paper's "without the 4D follower", Fig. 16):
                   a carrot chaser at a fixed cruise speed that ignores the times.
 
-``lookahead`` (m) is the carrot distance for ``carrot``/``constant``; for ``feedforward`` it only
+``lookahead`` (m) is the carrot distance for ``carrot``/``constant``; for ``feedforward``/``predictive`` it only
 sizes the closest-point search window. All followers share the windowed monotone closest-point search of :class:`CurveTracker` and expose
 ``closest_index`` (dense index), ``s`` (arc length m), ``time_error`` (scheduled time of the closest
 point minus now, s; negative = behind schedule) and ``space_error`` (m) of the last command.
@@ -20,13 +31,17 @@ from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
+import bisect
+import math
+from dataclasses import dataclass
+
 import numpy as np
 
 from .generator import DEFAULT_SPACING, CurveTracker, ReferenceCurve, densify
 
-FOLLOWERS = ("carrot", "feedforward", "constant")
-DEFAULT_FOLLOWER = "feedforward"
-DEFAULT_LOOKAHEAD = {"carrot": 1.5, "feedforward": 1.5, "constant": 1.5}  # m
+FOLLOWERS = ("carrot", "feedforward", "constant", "predictive")
+DEFAULT_FOLLOWER = "predictive"
+DEFAULT_LOOKAHEAD = {"carrot": 1.5, "feedforward": 1.5, "constant": 1.5, "predictive": 1.5}  # m
 PX4_Z_VEL_MAX_UP = 3.0  # m/s, PX4 default MPC_Z_VEL_MAX_UP
 PX4_Z_VEL_MAX_DN = 1.5  # m/s, PX4 default MPC_Z_VEL_MAX_DN
 
@@ -297,7 +312,280 @@ class FeedforwardFollower(_CurveFollower):
         return out
 
 
-_CLASSES = {"carrot": CarrotFollower, "feedforward": FeedforwardFollower, "constant": ConstantSpeedFollower}
+@dataclass(frozen=True)
+class ResponseModel:
+    """Closed-loop velocity response of the vehicle under offboard velocity control, per channel
+    (horizontal, vertical): v' = (gain * u(t - dead_time) + bias - v) / tau, plus the feedback gains
+    designed for it (``kp`` 1/s on the predicted position error, ``kd`` - on the predicted velocity
+    error, ``bias_tc`` s time constant of the disturbance observer, ``obs_tau`` s the observer's own
+    time constant (a faster one than ``tau`` divides the innovation less: more robust))."""
+
+    name: str
+    dead_time: tuple[float, float]  # s
+    tau: tuple[float, float]  # s
+    gain: tuple[float, float]  # -
+    kp: tuple[float, float]  # 1/s
+    kd: tuple[float, float]  # -
+    bias_tc: float  # s
+    obs_tau: tuple[float, float]  # s
+
+    def axes(self, pair: tuple[float, float]) -> np.ndarray:
+        """(horizontal, vertical) -> per ENU axis (3,)."""
+        return np.array([pair[0], pair[0], pair[1]], dtype=float)
+
+
+#: ``px4``: fitted to the default model's 1-2 m/s steps (``identify_response``: horizontal dead time
+#: 0.33-0.44 s, fast gain 0.77-0.88, tau 0.3-0.5 s, then the drag creep, left to the observer);
+#: the control law uses a slower tau (0.7 s) than the fit, which is more robust on a vehicle faster
+#: than modelled (SIH_KDV 0.2). Vertical: dead 0.28 s, tau 0.18 s, gain 0.95. Gains tuned on the
+#: PX4-calibrated model (seeds 0-4, straight / turn+climb / mixed-speed plans) and checked on
+#: SIH_KDV 0.2 and the instant vehicle; the model is never the exact simulator.
+#: ``ideal``: the velocity follows the command at once (``--vehicle ideal``).
+RESPONSE_MODELS = (
+    ResponseModel("px4", dead_time=(0.38, 0.28), tau=(0.7, 0.18), gain=(0.8, 0.95), kp=(4.0, 2.0),
+                  kd=(0.0, 0.0), bias_tc=0.2, obs_tau=(0.4, 0.18)),
+    ResponseModel("ideal", dead_time=(0.0, 0.0), tau=(1e-3, 1e-3), gain=(1.0, 1.0), kp=(1.5, 1.5),
+                  kd=(0.0, 0.0), bias_tc=0.5, obs_tau=(1e-3, 1e-3)),
+)
+
+
+def identify_response(t: np.ndarray, v: np.ndarray, amplitude: float, t_max: float = 2.0
+                      ) -> tuple[float, float, float]:
+    """Least-squares first-order-plus-dead-time fit of a velocity step response (t s, v m/s, step
+    ``amplitude`` m/s) over ``t <= t_max``: returns (dead_time s, tau s, gain). Grid search over
+    dead time (10 ms) and tau (10 ms), the gain solved in closed form."""
+    t = np.asarray(t, float)
+    y = np.asarray(v, float) / amplitude
+    m = t <= t_max
+    t, y = t[m], y[m]
+    best = (math.inf, 0.0, 0.0, 0.0)
+    taus = np.arange(0.05, 2.0, 0.01)
+    for th in np.arange(0.0, 0.8, 0.01):
+        x = np.where(t[None, :] > th, 1.0 - np.exp(-(t[None, :] - th) / taus[:, None]), 0.0)
+        xx = np.einsum("ij,ij->i", x, x)
+        g = np.where(xx > 0, x @ y / np.maximum(xx, 1e-12), 0.0)
+        err = np.sum((g[:, None] * x - y[None, :]) ** 2, axis=1)
+        k = int(np.argmin(err))
+        if err[k] < best[0]:
+            best = (float(err[k]), float(th), float(taus[k]), float(g[k]))
+    return best[1], best[2], best[3]
+
+
+def _bounded(v: np.ndarray, limit: float) -> np.ndarray:
+    """``v`` scaled down to norm <= limit (direction kept)."""
+    n = float(np.linalg.norm(v))
+    return v * (limit / n) if n > limit else v
+
+
+class PredictiveFollower(_CurveFollower):
+    """Model-predictive 4D follower: Smith-like prediction over the dead time with the commands
+    already sent, a disturbance observer, and a first-order-inverting tracking law.
+
+    Every call (plan clock ``t`` s, measured ENU position m and velocity m/s):
+
+    1. observer: for every model of ``models``, the one-step velocity prediction from the last call
+       (with the command in effect then, i.e. sent one dead time earlier) is compared with the
+       measured velocity; the innovation, divided by the step's model response, updates that
+       model's velocity bias (time constant ``bias_tc``; it absorbs PX4's drag creep, wind and the
+       turbulence) and its score (squared innovation, smoothed over ``score_tc`` s);
+    2. model choice (``adapt``): the model with the lowest score, when below ``switch_ratio`` x the
+       active one's;
+    3. prediction: from the measured state, the active model is run over its horizontal dead time
+       H with the commands still in the pipeline -> predicted position p_H and velocity v_H;
+    4. law, at time t + H on the curve (closest point q of p_H, tangent T along the chord to
+       ``chord`` m further): u_ff = T * scheduled speed at t + H + tau (first-order inversion: the
+       velocity a lag tau later), e = T * (s_ref - s_H) + (q - p_H),
+       u = (u_ff + kp * e + kd * (T * v_ref - v_H) - bias) / gain, capped at max_speed (direction
+       kept). Past the end (or t + H past the plan's end): onto the final waypoint and hold, at no
+       less than the speed that still arrives there on time while the plan lasts.
+
+    Robustness: the feedback part (kp, kd terms) is bounded to ``max_correction`` m/s unless the
+    drone is more than ``catch_up`` m behind schedule (large swings meet PX4's acceleration and
+    jerk limits, lag the model lacks: a limit cycle on the lightly damped SIH_KDV 0.2 vehicle); the
+    observer adapts the bias only near a steady state (weight 1 / (1 + (|g u - v| / bias_gate)^2));
+    over max_speed the along-track part is shortened first (``cross_first``), so a drone catching
+    up at full speed still corrects sideways. The speed cap is the plan's max_speed, as for every
+    follower: on a leg scheduled close to it (mixed_speed: 3.5 of 4 m/s) PX4's drag creep can
+    still make it fall behind by up to 0.5 s.
+    """
+
+    name = "predictive"
+    CROSS_SHARE = 0.5  # -, largest share of max_speed the cross-track part may take at the cap
+
+    def __init__(self, waypoints, max_speed, lookahead=None, *, models=RESPONSE_MODELS,
+                 adapt: bool = True, score_tc: float = 2.0, switch_ratio: float = 0.5,
+                 bias_limit: float = 1.5, bias_gate: float = 0.5, max_correction: float = 0.5,
+                 catch_up: float = 1.0, cross_first: bool = True, chord: float = 1.5,
+                 rate_hz: float = 20.0, **kw):
+        super().__init__(waypoints, max_speed, lookahead, **kw)
+        if not models:
+            raise ValueError("at least one response model")
+        self.models = tuple(models)
+        self.adapt = bool(adapt)
+        self.score_tc = float(score_tc)  # s
+        self.switch_ratio = float(switch_ratio)
+        self.bias_limit = float(bias_limit)  # m/s per axis
+        self.max_correction = float(max_correction)  # m/s, bound of the feedback part (0: none)
+        self.catch_up = float(catch_up)  # m behind schedule beyond which the bound is lifted
+        self.cross_first = bool(cross_first)  # speed cap shortens the along-track part first
+        self.bias_gate = float(bias_gate)  # m/s, |command - velocity| that halves the bias adaptation
+        self.chord = float(chord)  # m
+        self.rate_hz = float(rate_hz)  # Hz, only for the very first call
+        self._state = [dict(theta=m.axes(m.dead_time), tau=m.axes(m.tau), gain=m.axes(m.gain),
+                            kp=m.axes(m.kp), kd=m.axes(m.kd), obs_tau=m.axes(m.obs_tau),
+                            tc=float(m.bias_tc), bias=np.zeros(3), score=0.0) for m in self.models]
+        self.active = 0
+        self._sent_t: list[float] = []  # plan clock s of every command sent (recent ones)
+        self._sent_u: list[np.ndarray] = []  # the commands, ENU m/s
+        self._prev: tuple[float, np.ndarray] | None = None
+        self.predicted_position = np.full(3, np.nan)  # ENU m, telemetry: p_H of the last call
+        self.pred_tracker = CurveTracker(self.curve, window=max(self.lookahead, 1.0))
+        self._pred_anchored = False
+
+    @property
+    def model(self) -> str:
+        """Name of the response model in use."""
+        return self.models[self.active].name
+
+    @property
+    def bias(self) -> np.ndarray:
+        """The active model's velocity-bias estimate (ENU m/s)."""
+        return self._state[self.active]["bias"].copy()
+
+    def _on_new_plan(self) -> None:
+        self.pred_tracker = CurveTracker(self.curve, window=max(self.lookahead, 1.0))
+        self._pred_anchored = False
+
+    def _cap_cross_first(self, u: np.ndarray, tangent: np.ndarray) -> np.ndarray:
+        """Over max_speed: keep the cross-track part, shorten the along-track part (a drone
+        catching up at full speed still corrects sideways; a plain rescale would not). The cross
+        part takes at most CROSS_SHARE of max_speed, so the drone always keeps moving along."""
+        n = float(np.linalg.norm(u))
+        if n <= self.max_speed:
+            return u
+        along = float(u @ tangent)
+        cross = _bounded(u - tangent * along, self.CROSS_SHARE * self.max_speed)
+        nc = float(np.linalg.norm(cross))
+        return cross + tangent * math.copysign(math.sqrt(self.max_speed ** 2 - nc * nc), along)
+
+    def _sent_at(self, tq: np.ndarray) -> np.ndarray:
+        """Per axis, the command sent at or before time tq[axis] (zero before the first)."""
+        out = np.zeros(3)
+        for i in range(3):
+            k = bisect.bisect_right(self._sent_t, float(tq[i]) + 1e-9) - 1
+            if k >= 0:
+                out[i] = self._sent_u[k][i]
+        return out
+
+    def _observe(self, t: float, v: np.ndarray) -> float:
+        """Step 1 and 2; returns the time since the last call (s)."""
+        if self._prev is None:
+            return 1.0 / self.rate_hz
+        t0, v0 = self._prev
+        dt = t - t0
+        if dt <= 1e-6:
+            return 1.0 / self.rate_hz
+        lam = math.exp(-dt / self.score_tc)
+        for m in self._state:
+            a = 1.0 - np.exp(-dt / m["obs_tau"])
+            u_eff = self._sent_at(t0 - m["theta"])
+            inn = v - (v0 + (m["gain"] * u_eff + m["bias"] - v0) * a)
+            m["score"] = lam * m["score"] + (1.0 - lam) * float(inn @ inn)
+            # adapt on what the model cannot explain near a steady state only: in a large
+            # transient (effective command far from the velocity) a faster or slower vehicle than
+            # modelled would show up as a bias and wind it up
+            w = 1.0 / (1.0 + ((u_eff * m["gain"] - v0) / self.bias_gate) ** 2) if self.bias_gate > 0 else 1.0
+            m["bias"] = np.clip(m["bias"] + w * inn / a * (1.0 - math.exp(-dt / m["tc"])),
+                                -self.bias_limit, self.bias_limit)
+        if self.adapt:
+            best = min(range(len(self._state)), key=lambda i: self._state[i]["score"])
+            if best != self.active and self._state[best]["score"] < self.switch_ratio * self._state[self.active]["score"]:
+                self.active = best
+        return min(dt, 0.5)
+
+    def command(self, t: float, position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        p = np.asarray(position, dtype=float)
+        v = np.asarray(velocity, dtype=float)
+        c = self.curve
+        self._track(t, p)  # telemetry on the measured state
+        dt = self._observe(t, v)
+        self._prev = (t, v.copy())
+        m = self._state[self.active]
+        theta, tau, gain = m["theta"], m["tau"], m["gain"]
+        # 3. prediction over the horizontal dead time with the commands still in the pipeline
+        horizon = float(theta[0])
+        n = int(round(horizon / dt))
+        p_h, v_h = p.copy(), v.copy()
+        if n > 0:
+            h = horizon / n
+            a = 1.0 - np.exp(-h / tau)
+            last = self._sent_u[-1] if self._sent_u else np.zeros(3)
+            for k in range(n):
+                tk = t + k * h
+                # past commands where known; the vertical channel's shorter dead time reaches the
+                # command about to be sent: the last one stands in for it
+                u_eff = np.where(tk - theta < t - 1e-9, self._sent_at(tk - theta), last)
+                v_next = v_h + (gain * u_eff + m["bias"] - v_h) * a
+                p_h = p_h + 0.5 * (v_h + v_next) * h
+                v_h = v_next
+        self.predicted_position = p_h
+        if not self._pred_anchored:
+            self.pred_tracker.s = self.s
+            self._pred_anchored = True
+        s_h = self.pred_tracker.update(p_h)
+        t_h = t + horizon
+        # 4. tracking law at the predicted time
+        if s_h >= c.length - 1e-6 or t_h >= c.t_end:
+            v_ref = np.zeros(3)
+            u_ff = np.zeros(3)
+            err = c.points[-1] - p_h
+            e_along = 0.0
+            tangent = None
+        else:
+            q = c.position_at_s(s_h)
+            ahead = c.position_at_s(min(s_h + self.chord, c.length))
+            tangent = ahead - q
+            tangent = tangent / max(float(np.linalg.norm(tangent)), 1e-9)
+            s_ref = float(c.s_at_time(t_h))
+            v_ref = tangent * c.speed_at_s(s_ref)
+            # the final stop is not anticipated (that would arrive late): up to the plan's end the
+            # scheduled speed, then the end law below
+            t_lead = min(t_h + float(tau[0]), c.t_end - 1e-6)
+            u_ff = tangent * c.speed_at_s(float(c.s_at_time(t_lead)))
+            e_along = s_ref - s_h
+            err = tangent * e_along + (q - p_h)
+        fb = m["kp"] * err + m["kd"] * (v_ref - v_h)
+        if self.max_correction > 0:
+            # bounded correction: big swings meet PX4's acceleration and jerk limits, which add
+            # lag the model does not have (a limit cycle on a lightly damped, low-drag vehicle);
+            # the along-track part is unbounded only to catch up, more than ``catch_up`` m behind
+            if tangent is not None and e_along > self.catch_up:
+                fb_al = tangent * float(fb @ tangent)
+                fb = fb_al + _bounded(fb - fb_al, self.max_correction)
+            else:
+                fb = _bounded(fb, self.max_correction)
+        u = (u_ff + fb - m["bias"]) / gain
+        at_end = s_h >= c.length - 1e-6 or t_h >= c.t_end
+        left = c.t_end - t
+        if at_end and left > dt:  # plan time left: at least the speed that arrives on time
+            to_end = c.points[-1] - p
+            d_now = float(np.linalg.norm(to_end))
+            need = d_now / left
+            if d_now > 1e-6 and need > float(np.linalg.norm(u)):
+                u = to_end * (need / d_now)
+        if tangent is not None and self.cross_first:
+            u = self._cap_cross_first(u, tangent)
+        out = self._cap(u)
+        self._sent_t.append(t)
+        self._sent_u.append(out.copy())
+        if len(self._sent_t) > 400:  # keep the last seconds (a dead time is < 1 s)
+            del self._sent_t[:200], self._sent_u[:200]
+        return out
+
+
+_CLASSES = {"carrot": CarrotFollower, "feedforward": FeedforwardFollower, "constant": ConstantSpeedFollower,
+            "predictive": PredictiveFollower}
+_TAKES_RATE = (FeedforwardFollower, PredictiveFollower)
 
 
 def make_follower(name: str, waypoints: np.ndarray, max_speed: float, lookahead: float | None = None,
@@ -307,6 +595,6 @@ def make_follower(name: str, waypoints: np.ndarray, max_speed: float, lookahead:
         cls = _CLASSES[name]
     except KeyError:
         raise ValueError(f"unknown follower {name!r} (choose from {', '.join(FOLLOWERS)})") from None
-    if cls is not FeedforwardFollower:
+    if not issubclass(cls, _TAKES_RATE):
         kw.pop("rate_hz", None)
     return cls(np.asarray(waypoints, dtype=float), max_speed, lookahead, **kw)

@@ -74,7 +74,7 @@ def simulate(waypoints: np.ndarray, max_speed: float, follower: str = DEFAULT_FO
         raise ValueError("rate_hz must be positive")
     wp = np.asarray(waypoints, dtype=float)
     kw = dict(follower_kw)
-    if follower == "feedforward":
+    if follower in ("feedforward", "predictive"):
         kw.setdefault("rate_hz", rate_hz)
     f = make_follower(follower, wp, max_speed, lookahead, **kw)
     model = VehicleModel(params, position=tuple(wp[0, :3]), wind_mps=wind_mps, noise_m=noise_m, seed=seed,
