@@ -170,7 +170,7 @@ class _Flight:
             await asyncio.sleep(wait)
         elif wait < -0.5:
             self.event(f"at the first waypoint {-wait:.1f} s late", logging.WARNING)
-        kw: dict[str, Any] = {"rate_hz": self.rate_hz} if self.follower_name == "feedforward" else {}
+        kw: dict[str, Any] = {"rate_hz": self.rate_hz} if self.follower_name in ("feedforward", "predictive") else {}
         kw.update(self.follower_options)
         self.follower = make_follower(self.follower_name, wp, self.plan.max_speed, self.lookahead, **kw)
         self.event(f"following plan {self.plan.id} with {self.follower_name} at {self.rate_hz:g} Hz")
