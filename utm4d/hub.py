@@ -368,6 +368,11 @@ def _pair_events(traffic: Traffic, pairs: np.ndarray) -> list[PairEvent]:
 _UNHEARD_PRIORITY = 2**62  # effective priority of a drone that cannot receive revisions
 
 
+def _no_waypoint_pairs(points, owner, safety_distance, tau) -> np.ndarray:
+    """Detector for continuous mode: the waypoint rule finds nothing, the continuous check does all."""
+    return np.empty((0, 2), dtype=np.int64)
+
+
 def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) -> CycleResult:
     """One monitoring + deconfliction cycle over the drones' estimated trajectories (pure numeric)."""
     t0 = time.perf_counter()
@@ -395,18 +400,21 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) ->
 
     # The hub protects delta + margin (the tracking margin), so that is what it detects and resolves.
     separation = cfg.safety_distance + cfg.margin
-    detect = grid_detector(traffic, separation, cfg.tau, cfg.cell)
-    pairs = detect(traffic.points, traffic.owner, separation, cfg.tau)
-    events = _pair_events(traffic, pairs)
-    for e in events:
-        e.a, e.b = active[e.a], active[e.b]
-    result = CycleResult(now, traffic.points.shape[0], events, {}, {}, 0, 0, [], 0.0)
     if cfg.mode == "continuous":
-        # Losses between waypoints, which the waypoint rule cannot see, are conflicts too.
-        have = {(min(e.a, e.b), max(e.a, e.b)) for e in events}
-        for a, b, tm, dist in _continuous_losses(traffic.points, traffic, separation, cfg.tau, active):
-            if (min(a, b), max(a, b)) not in have:
-                events.append(PairEvent(min(a, b), max(a, b), tm, dist, tm, tm))
+        # The exact closest approach of the estimated (interpolated) trajectories: it sees losses
+        # between the samples, and raises no false alarm for samples of drones running early or
+        # late by different amounts (the waypoint rule compares samples up to tau apart in time).
+        detect = _no_waypoint_pairs
+        events = [
+            PairEvent(min(a, b), max(a, b), tm, dist, tm, tm)
+            for a, b, tm, dist in _continuous_losses(traffic.points, traffic, separation, cfg.tau, active)
+        ]
+    else:
+        detect = grid_detector(traffic, separation, cfg.tau, cfg.cell)
+        events = _pair_events(traffic, detect(traffic.points, traffic.owner, separation, cfg.tau))
+        for e in events:
+            e.a, e.b = active[e.a], active[e.b]
+    result = CycleResult(now, traffic.points.shape[0], events, {}, {}, 0, 0, [], 0.0)
     if events:
         movable = np.array([drones[k].movable for k in active])
         frozen = (traffic.points[:, 3] < now + cfg.freeze_s) | ~movable[traffic.owner]
