@@ -371,7 +371,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
             print(f"utm4d hub on {server.url} (read API /traffic /conflicts /plans/ID, docs {server.url}/docs, "
                   f"drone link {server.url.replace('http', 'ws', 1)}/ws/drone); journal {args.db}; "
                   f"delta {delta:g} m + margin {args.margin:g} m, tau {tau:g} s, horizon {args.horizon:g} s, "
-                  f"freeze {config.freeze_s:g} s", file=sys.stderr, flush=True)
+                  f"freeze {config.freeze_s:g} s" + ("; read API needs the read token" if read_token else ""),
+                  file=sys.stderr, flush=True)
 
         await server.serve_forever(started)
 
