@@ -522,6 +522,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="mock vehicles' random seed (default 0)")
     p.add_argument("--follower", choices=FOLLOWERS, default=None,
                    help=f"the 4D follower of the drones (default {DEFAULT_FOLLOWER}; scenario 3's uav0 flies constant)")
+    p.add_argument("--serve", action="store_true",
+                   help="print the live page's URL and keep the hub up after the run (replay) until Ctrl-C")
     p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     return parser
 

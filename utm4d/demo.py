@@ -374,11 +374,14 @@ def free_udp_port() -> int:
 
 
 async def run_demo(config: DemoConfig | None = None, on_event: Callable[[DemoEvent], Any] | None = None,
-                   stop: asyncio.Event | None = None, drones_in_process: int | None = None) -> DemoResult:
+                   stop: asyncio.Event | None = None, drones_in_process: int | None = None,
+                   serve: Callable[[str], Any] | None = None) -> DemoResult:
     """Run one scenario: hub, mocked PX4s and flights, all owned here; returns when every drone landed.
 
     ``stop`` (set on Ctrl-C by the CLI) makes every flight hold and land; the result then holds what
     was flown. ``drones_in_process``: total drones in this event loop (several demos at once).
+    ``serve`` (``--serve``): awaited with the hub's base URL once the flights are over, the hub (live
+    page, replay from its journal) staying up until it returns.
     """
     from . import hub as hubmod
     from .flight import fly
@@ -418,6 +421,8 @@ async def run_demo(config: DemoConfig | None = None, on_event: Callable[[DemoEve
         async with hubmod.HubServer(hub) as server:
             watcher.emit("info", None, f"hub on {server.url}; {len(plans)} mocked PX4 vehicles; plan t=0 in "
                          f"{cfg.start_lead:g} s; " + ", ".join(f"{p.id} ({followers[p.id]})" for p in plans))
+            if serve is not None:
+                watcher.emit("info", None, f"live page: {server.url}/ (the hub stays up after the run until Ctrl-C)")
             started: list[Any] = []
             try:
                 for v in vehicles:
@@ -455,6 +460,8 @@ async def run_demo(config: DemoConfig | None = None, on_event: Callable[[DemoEve
             finally:
                 for v in reversed(started):
                     await v.stop()
+            if serve is not None and not stop.is_set():
+                await serve(server.url)
             conflicts = [c.to_dict() for c in hub.conflicts.values()]
     drones = [
         drone_report(p, followers[p.id], results[p.id].status, clients[p.id].revision, results[p.id].metrics,
@@ -579,13 +586,26 @@ def cli_demo(args: Any) -> int:
         print(e.line(), file=out, flush=True)
 
     interrupted = False
+    holding = False  # --serve: the run is over, the hub is up until Ctrl-C
 
     async def main() -> DemoResult:
         loop = asyncio.get_running_loop()
         stop = asyncio.Event()
+        release = asyncio.Event()
         me = asyncio.current_task()
 
+        async def hold(url: str) -> None:
+            nonlocal holding
+            holding = True
+            print(f"utm4d demo: run over; live page {url}/ , replay {url}/?replay=latest ; "
+                  "the hub stays up until Ctrl-C", file=out, flush=True)
+            await release.wait()
+
         def interrupt() -> None:
+            if holding:  # --serve after the run: Ctrl-C is the normal end
+                print("utm4d demo: stopping the hub", file=sys.stderr, flush=True)
+                release.set()
+                return
             if stop.is_set():  # second Ctrl-C: give up on the landings
                 assert me is not None
                 me.cancel()
@@ -600,7 +620,7 @@ def cli_demo(args: Any) -> int:
             loop.add_signal_handler(sig, interrupt)
         try:
             config = DemoConfig(scenario=args.scenario, seed=args.seed, default_follower=getattr(args, "follower", None))
-            return await run_demo(config, on_event, stop)
+            return await run_demo(config, on_event, stop, serve=hold if getattr(args, "serve", False) else None)
         finally:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)
