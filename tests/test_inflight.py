@@ -21,6 +21,9 @@ from utm4d.cli import main
 from utm4d.plans import load_plans
 from utm4d.tracking import FlightLog
 
+# the three scenarios fly once, together, in one module-scoped fixture: keep them on one xdist worker
+pytestmark = pytest.mark.xdist_group("inflight")
+
 ROOT = Path(__file__).resolve().parents[1]
 DELTA = demo.SAFETY_DISTANCE
 FINISH_TOL = demo.FINISH_TOLERANCE  # s: "within ~0.5 s of schedule"
@@ -123,7 +126,7 @@ def test_cli_demo_json_and_plots(tmp_path, monkeypatch, capsys):
     """The CLI wiring (options, --json, --plot, exit code) on a synthetic result instead of a flight."""
     seen = {}
 
-    async def fake_run_demo(config, on_event=None, stop=None, drones_in_process=None):
+    async def fake_run_demo(config, on_event=None, stop=None, drones_in_process=None, serve=None):
         seen["config"] = config
         on_event(demo.DemoEvent(0.5, "info", None, "live line"))
         return synthetic_result(config.scenario)
@@ -145,7 +148,7 @@ def test_cli_demo_json_and_plots(tmp_path, monkeypatch, capsys):
     failed = synthetic_result(1)
     failed.drones[1].status = "aborted"
 
-    async def failing(config, on_event=None, stop=None, drones_in_process=None):
+    async def failing(config, on_event=None, stop=None, drones_in_process=None, serve=None):
         return failed
 
     monkeypatch.setattr(demo, "run_demo", failing)
@@ -167,7 +170,7 @@ def test_cli_demo_bad_options(tmp_path, capsys):
 def test_cli_demo_vehicle_not_found_is_one_line(monkeypatch, capsys):
     from utm4d.vehicle_link import VehicleTimeout
 
-    async def no_vehicle(config, on_event=None, stop=None, drones_in_process=None):
+    async def no_vehicle(config, on_event=None, stop=None, drones_in_process=None, serve=None):
         raise ExceptionGroup("flights", [VehicleTimeout("fly uav1: no vehicle found on udpin://127.0.0.1:1 within 20 s")])
 
     monkeypatch.setattr(demo, "run_demo", no_vehicle)

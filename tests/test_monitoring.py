@@ -138,10 +138,19 @@ def test_grid_equals_exhaustive_on_random_scenarios(
 
 
 def test_random_grid_scenarios_do_have_conflicts():
-    """Guard against a generator that makes the equality test vacuous."""
-    if not CONFLICTS_SEEN:
-        test_grid_equals_exhaustive_on_random_scenarios()
-    seen = np.array(CONFLICTS_SEEN)
+    """Guard against a generator that makes the equality test vacuous: the scenarios it draws from
+    (same generator, same parameter ranges, fixed seeds here) hold conflicts often, and many."""
+    rng = np.random.default_rng(0)
+    seen = []
+    for k in range(200):
+        delta = float(rng.choice([1.0, 5.0, 50.0]))
+        tau = float(rng.choice([0.5, 1.0, 3.7, 5.0]))
+        v_max = float(rng.choice([0.1, 0.5, 1.0, 3.0]))
+        box = float(rng.choice([0.5, 1.0, 2.0, 5.0]))
+        tr = random_traffic(k, int(rng.integers(1, 10)), int(rng.integers(2, 15)), tau, v_max * delta / tau,
+                            box * delta, 0.0, bool(rng.integers(0, 2)))
+        seen.append(len(detect_exhaustive(tr.points, tr.owner, delta, tau)))
+    seen = np.array(seen + CONFLICTS_SEEN)
     assert (seen > 0).mean() > 0.25 and seen.sum() > 100
 
 

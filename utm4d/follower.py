@@ -377,6 +377,9 @@ def _bounded(v: np.ndarray, limit: float) -> np.ndarray:
     return v * (limit / n) if n > limit else v
 
 
+END_BRAKING = 0.5  # m/s^2, predictive follower's approach to the final waypoint after the plan's end
+
+
 class PredictiveFollower(_CurveFollower):
     """Model-predictive 4D follower: Smith-like prediction over the dead time with the commands
     already sent, a disturbance observer, and a first-order-inverting tracking law.
@@ -555,7 +558,15 @@ class PredictiveFollower(_CurveFollower):
             e_along = s_ref - s_h
             err = tangent * e_along + (q - p_h)
         fb = m["kp"] * err + m["kd"] * (v_ref - v_h)
-        if self.max_correction > 0:
+        if tangent is None:
+            # past the plan's end: converge onto the final waypoint and hold there. A braking
+            # profile (speed sqrt(2 a d), at most kp d) on the predicted position: a drone still
+            # far away (it was held up, e.g. by a link loss) comes in at up to max_speed instead of
+            # crawling at the bounded correction, and slows down smoothly without overshoot.
+            d_end = float(np.linalg.norm(err))
+            speed = min(float(m["kp"][0]) * d_end, math.sqrt(2.0 * END_BRAKING * d_end))
+            fb = err * (speed / d_end) if d_end > 1e-9 else np.zeros(3)
+        elif self.max_correction > 0:
             # bounded correction: big swings meet PX4's acceleration and jerk limits, which add
             # lag the model does not have (a limit cycle on a lightly damped, low-drag vehicle);
             # the along-track part is unbounded only to catch up, more than ``catch_up`` m behind
