@@ -370,3 +370,17 @@ def test_cli_track_bad_input_exit_2_nothing_written(tmp_path):
     assert r.returncode == 2 and "--lookahead" in r.stderr
     r = run_cli(PLANS / "single.yaml", "--follower", "pid")
     assert r.returncode == 2
+
+
+def test_catch_up_floor_bounds_the_time_error_from_rest():
+    """Starting from rest at t0 costs time error that no capped follower can avoid on the PX4 model
+    (and almost none on an instant vehicle); the default follower's plan-long error sits just above."""
+    from utm4d.tracking import catch_up_floor, metrics, simulate
+
+    plan = load_plans([ROOT / "flightplans" / "single.yaml"]).plans[0]
+    px4 = catch_up_floor(plan.waypoints, plan.max_speed, seed=0)
+    ideal = catch_up_floor(plan.waypoints, plan.max_speed, seed=0, vehicle="ideal")
+    assert 3.0 < px4["catch_up_time"] < 10.0 and 0.03 < px4["time_error_mean_floor"] < 0.15
+    assert ideal["time_error_mean_floor"] < 0.2 * px4["time_error_mean_floor"]
+    m = metrics(simulate(plan.waypoints, plan.max_speed, seed=0), plan.waypoints)
+    assert m["time_error"]["mean"] >= 0.9 * px4["time_error_mean_floor"]

@@ -7,6 +7,7 @@ the plan's clock (s) in the plan's local ENU frame (m, m/s). ``metrics`` works o
 The README table of all followers on all shipped plans is made by::
 
     python -m utm4d.tracking --table [PLANS ...]        (default: flightplans/)
+    python -m utm4d.tracking --floor PLAN ...           (what the start from rest alone costs)
 """
 
 from __future__ import annotations
@@ -335,18 +336,63 @@ def table(paths: Sequence[str], seed: int = 0) -> str:
     return "\n".join(lines)
 
 
+def catch_up_floor(waypoints: np.ndarray, max_speed: float, *, seed: int = 0, vehicle: str = "px4",
+                   rate_hz: float = 20.0, params: Any = None) -> dict[str, float]:
+    """How much time error the start from rest costs any follower (a lower-bound estimate).
+
+    From rest at the first waypoint at t0, the vehicle model is commanded ``max_speed`` along the
+    curve (the fastest any capped follower may ask for) until the drone first reaches the schedule;
+    the time error is then counted as zero. Returns the catch-up time (s after t0) and the mean of
+    |time error| over the plan's duration (s) that this catch-up alone contributes, to compare with
+    the Table-1 time error of a real follower.
+    """
+    from .vehicle_model import VehicleModel
+
+    wp = np.asarray(waypoints, dtype=float)
+    c = densify(wp)
+    model = VehicleModel(params, position=tuple(wp[0, :3]), seed=seed, ideal=(vehicle == "ideal"))
+    tracker = CurveTracker(c, window=1.5)
+    tracker.anchor(model.position, 0.0, min(c.length, 4.5))
+    period = 1.0 / rate_hz
+    t, area = float(c.t0), 0.0
+    while t < c.t_end:
+        s_now = tracker.update(model.position)
+        err = c.scheduled_time(s_now, t) - t
+        if err >= 0.0 and t > c.t0:  # on schedule again (at t0 it is, trivially)
+            break
+        area += -err * period
+        ahead = c.position_at_s(min(s_now + 1.5, c.length))
+        d = ahead - model.position
+        v_cmd = d / max(float(np.linalg.norm(d)), 1e-9) * max_speed
+        model.advance(period, velocity_sp=v_cmd)
+        t += period
+    duration = float(c.t_end - c.t0)
+    return {"catch_up_time": t - float(c.t0), "time_error_mean_floor": area / duration}
+
+
 def _main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m utm4d.tracking", description=__doc__.splitlines()[0])
     ap.add_argument("--table", action="store_true", help="markdown table of all followers on the plans")
+    ap.add_argument("--floor", action="store_true",
+                    help="time error that the catch-up from rest alone costs (max speed until on schedule)")
     ap.add_argument("plans", nargs="*", default=["flightplans"])
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    if not args.table:
-        ap.error("nothing to do (use --table; single flights: utm4d track PLAN)")
-    from .plans import PlanError
+    if not (args.table or args.floor):
+        ap.error("nothing to do (use --table or --floor; single flights: utm4d track PLAN)")
+    from .plans import PlanError, load_plans
 
     try:
-        print(table(args.plans, args.seed))
+        if args.floor:
+            for p in load_plans(args.plans).plans:
+                f = catch_up_floor(p.waypoints, p.max_speed, seed=args.seed)
+                m = metrics(simulate(p.waypoints, p.max_speed, seed=args.seed), p.waypoints)
+                print(f"{p.id}: catch-up from rest at max speed {f['catch_up_time']:.2f} s, costing a time-error "
+                      f"mean of {f['time_error_mean_floor']:.3f} s over the plan; {DEFAULT_FOLLOWER}: "
+                      f"{m['time_error']['mean']:.3f} s ({m['time_error_after_catch_up']['mean']:.3f} s after its "
+                      f"catch-up at {m['catch_up_time']:.2f} s)")
+        if args.table:
+            print(table(args.plans, args.seed))
     except PlanError as e:
         print(f"utm4d: error: {e}", file=sys.stderr)
         return 2
