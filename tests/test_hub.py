@@ -39,6 +39,8 @@ from utm4d.hub_client import HubClient, drone_link_url
 from utm4d.journal import Journal
 from utm4d.plans import Plan, plan_from_dict, position_at
 
+from hubsim import SimDrone
+
 TOKENS = {"hi": "token-of-hi-0123456789", "lo": "token-of-lo-0123456789", "x": "token-of-x-0123456789"}
 DELTA, TAU, MARGIN = 4.0, 0.5, 0.5
 
@@ -339,26 +341,6 @@ async def test_second_registration_replaces_the_first_link(hub):
 
 # ---------------------------------------------------------------------------------------------
 # two drones on a conflicting course
-
-
-class SimDrone:
-    """Flies the client's current plan with perfect tracking; logs (UNIX s, x, y, z)."""
-
-    def __init__(self, client: HubClient):
-        self.client = client
-        self.log: list[tuple[float, float, float, float]] = []
-
-    async def fly(self, until_t: float) -> None:
-        c = self.client
-        while True:
-            now = time.time()
-            t = now - c.epoch
-            p = position_at(c.plan.waypoints, t)
-            c.update(t, p, [0.0, 0.0, 0.0], schedule_offset=0.0)
-            self.log.append((now, *p))
-            if t > until_t:
-                return
-            await asyncio.sleep(0.05)
 
 
 async def test_conflict_revises_only_the_lower_priority_drone(hub, tmp_path):

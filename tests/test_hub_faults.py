@@ -35,6 +35,8 @@ from utm4d.hub_client import HubClient, drone_link_url
 from utm4d.journal import Journal
 from utm4d.plans import Plan, plan_from_dict, position_at
 
+from hubsim import SimDrone, stop_processes
+
 TOKENS = {"hi": "token-of-hi-0123456789", "lo": "token-of-lo-0123456789", "x": "token-of-x-0123456789"}
 DELTA, TAU, MARGIN = 4.0, 0.5, 0.5
 
@@ -52,31 +54,6 @@ def dipping(drone_id: str, priority: int, duration: float, y0: float = 8.0, y_mi
     wp = np.column_stack([-12 + 24 * t / duration, y_min + (y0 - y_min) * np.abs(t - duration / 2) / (duration / 2),
                           np.full_like(t, 10.0), t])
     return plan_from_dict({"id": drone_id, "priority": priority, "max_speed": 8.0, "waypoints": wp.tolist()})
-
-
-class SimDrone:
-    """Flies the client's current plan (perfect tracking, optionally late by `lag` s and displaced
-    by `offset` m); logs (UNIX s, x, y, z). `silent` stops the telemetry but not the flight."""
-
-    def __init__(self, client: HubClient, lag: float = 0.0, offset=(0.0, 0.0, 0.0)):
-        self.client = client
-        self.lag = lag
-        self.offset = np.asarray(offset, float)
-        self.silent = False
-        self.log: list[tuple[float, float, float, float]] = []
-
-    async def fly(self, until_t: float) -> None:
-        c = self.client
-        while True:
-            now = time.time()
-            t = now - c.epoch
-            p = position_at(c.plan.waypoints, t - self.lag) + self.offset
-            if not self.silent:
-                c.update(t, p, [0.0, 0.0, 0.0], schedule_offset=self.lag)
-            self.log.append((now, *p))
-            if t > until_t:
-                return
-            await asyncio.sleep(0.05)
 
 
 def min_distance(a: SimDrone, b: SimDrone) -> float:
@@ -226,14 +203,7 @@ async def test_sigkill_restart_loses_nothing_and_flights_carry_on(tmp_path):
         assert seen == sorted(set(seen)) and seen[0] == 1
         assert hi.revision == 0
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-                try:
-                    p.wait(20)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(5)
+        stop_processes(procs)
     plans_after, conflicts_after = journal_rows(tmp_path / "hub.sqlite")
     # no plan, revision or conflict lost: everything journalled before the kill is still there, unchanged
     assert set(plans_before) <= set(plans_after)
@@ -772,14 +742,7 @@ async def test_sigkill_mid_flight_over_mocked_px4_and_fly(tmp_path):
     finally:
         for v in vehicles:
             await v.stop()
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-                try:
-                    p.wait(20)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(5)
+        stop_processes(procs)
     assert r_hi.status == "completed" and r_lo.status == "completed", (r_hi.events, r_lo.events)
     # the restarted hub knew both flights from the journal, before they reconnected
     assert {d["id"] for d in restored["drones"]} == {"hi", "lo"}
