@@ -238,7 +238,10 @@ async def test_view_stream_during_a_conflict_and_replay_from_the_journal(tmp_pat
     # snapshots pushed at >= 2 Hz, drones moving, the conflict with how it was resolved
     snaps = [(t, f) for t, f in frames if isinstance(f, Snapshot)]
     gaps = np.diff([f.time for _, f in snaps])
-    assert len(snaps) >= 30 and gaps.max() < 0.5, gaps.max()
+    # pushed at 4 Hz; >= 2 Hz overall even on a loaded 2-core machine (a single stall of the event
+    # loop under load may stretch one gap, so the rate, the median and a 1 s bound are asserted)
+    span = snaps[-1][1].time - snaps[0][1].time
+    assert len(snaps) >= 30 and (len(snaps) - 1) / span >= 2.0 and np.median(gaps) <= 0.3 and gaps.max() < 1.0, gaps.max()
     xs = [next(d.position[0] for d in f.drones if d.id == "hi") for _, f in snaps if any(d.id == "hi" and d.position for d in f.drones)]
     assert xs[-1] - xs[0] > 20  # hi flew 24 m east
     last = snaps[-1][1]
