@@ -218,7 +218,8 @@ def test_cli_sim_and_fly_log_json_plot_and_sigint(tmp_path):
         assert fly_.returncode == 0, err
         doc = json.loads(out)
         assert doc["plan"] == "short" and doc["status"] == "completed" and doc["follower"] == "carrot"
-        assert doc["space_error"]["mean"] < 0.3 and doc["finish_time"] == pytest.approx(6.0, abs=0.5)
+        # a 6 s plan: the offset the take-off hold's +-0.5-1 m wander leaves at t0 dominates the mean
+        assert doc["space_error"]["mean"] < 0.4 and doc["finish_time"] == pytest.approx(6.0, abs=0.5)
         lines = csv.read_text().splitlines()
         assert lines[0] == "t,x,y,z,vx,vy,vz,cmd_vx,cmd_vy,cmd_vz" and len(lines) > 150
         assert float(lines[1].split(",")[0]) == pytest.approx(0.0, abs=0.1)  # --start-at: t = 0 there

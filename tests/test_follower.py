@@ -79,7 +79,9 @@ def test_factory_and_protocol(name):
     assert isinstance(f, Follower)
     v = f.command(0.0, STRAIGHT[0, :3], np.zeros(3))
     assert v.shape == (3,) and np.all(np.isfinite(v))
-    assert 0 < np.linalg.norm(v) <= 4.0 + 1e-9
+    # from rest the predictive follower's setpoint may exceed max speed by its overdrive
+    limit = 4.0 * (1.0 + getattr(f, "overdrive", 0.0))
+    assert 0 < np.linalg.norm(v) <= limit + 1e-9
     assert f.closest_index == 0 and f.s == pytest.approx(0.0)
 
 
@@ -149,3 +151,28 @@ def test_plan_swap_to_a_revision_only_changes_what_the_schedule_needs():
     f, g, before, after = _fly_and_swap("carrot", loop)
     assert abs(g.s - f.s) < 0.5
     assert np.linalg.norm(after - before) < 0.3
+
+
+@pytest.mark.parametrize("plan_name", ["single", "turn_climb", "mixed_speed"])
+@pytest.mark.parametrize("noise", [0.0, 0.1])
+def test_predictive_overdrive_keeps_the_flown_speed_within_max_speed(plan_name, noise):
+    """The setpoint may exceed max_speed (PX4's velocity loop under drag creeps up to it), the
+    drone itself may not: on the PX4 model, flown speed <= max_speed (1 % for the model's
+    turbulence), setpoints <= (1 + overdrive) max_speed and above max_speed only while the drone
+    is slower; without the overdrive the catch-up from rest costs more time error."""
+    from pathlib import Path
+
+    from utm4d.plans import load_plans
+    from utm4d.tracking import metrics
+
+    p = load_plans([Path(__file__).resolve().parents[1] / "flightplans" / f"{plan_name}.yaml"]).plans[0]
+    log = simulate(p.waypoints, p.max_speed, "predictive", noise_m=noise, seed=0)
+    speed = np.linalg.norm(log.vel, axis=1)
+    cmd = np.linalg.norm(log.cmd, axis=1)
+    assert speed.max() <= 1.01 * p.max_speed, speed.max()
+    assert cmd.max() <= 1.25 * p.max_speed + 1e-9
+    over = cmd > p.max_speed + 1e-9
+    assert over.any() and speed[over].max() < p.max_speed
+    plain = simulate(p.waypoints, p.max_speed, "predictive", noise_m=noise, seed=0, overdrive=0.0)
+    assert np.linalg.norm(plain.cmd, axis=1).max() <= p.max_speed + 1e-9
+    assert metrics(log, p.waypoints)["time_error"]["mean"] < metrics(plain, p.waypoints)["time_error"]["mean"]

@@ -261,3 +261,50 @@ def test_gusts_do_not_lift_a_landed_vehicle():
         m.step(0.05)
         assert m.on_ground and m.position[2] == 0.0
     np.testing.assert_array_equal(m.position, [0.0, 0.0, 0.0])
+
+
+def _peak_horizontal_acc(model: VehicleModel, duration: float, **sp) -> float:
+    """Largest horizontal |dv/dt| (m/s^2) over ``duration`` s under one setpoint (5 ms steps)."""
+    dt, peak, v0 = 0.005, 0.0, model.velocity[:2].copy()
+    for _ in range(int(round(duration / dt))):
+        model.step(dt, **sp)
+        v1 = model.velocity[:2].copy()
+        peak = max(peak, float(np.linalg.norm(v1 - v0)) / dt)
+        v0 = v1
+    return peak
+
+
+def test_offboard_velocity_bypasses_the_auto_mode_acceleration_and_jerk_limits():
+    """PX4 feeds offboard velocity setpoints straight to the velocity controller: no
+    MPC_ACC_HOR_MAX / MPC_JERK_MAX (only the tilt limit), while its position-controlled modes
+    (hold, takeoff, land: what the mock flies outside offboard) keep them."""
+    par = QUIET
+    offboard = VehicleModel(par, position=(0.0, 0.0, 20.0), seed=0)
+    offboard.advance(2.0)
+    a_off = _peak_horizontal_acc(offboard, 3.0, velocity_sp=np.array([8.0, 0.0, 0.0]))
+    held = VehicleModel(par, position=(0.0, 0.0, 20.0), seed=0)
+    held.advance(2.0)
+    a_pos = _peak_horizontal_acc(held, 3.0, position_sp=np.array([40.0, 0.0, 20.0]))
+    tilt = 9.80665 * np.tan(np.radians(par.MPC_TILTMAX_AIR))
+    assert par.MPC_ACC_HOR_MAX + 1.0 < a_off <= tilt + 0.1
+    assert a_pos <= par.MPC_ACC_HOR_MAX + 0.05
+
+
+def test_carrot_on_the_model_is_not_more_ideal_than_on_px4_sitl():
+    """The issue's carrot reference run on PX4 SITL, flown on the model (median of seeds 0-2): the
+    time errors, set by how fast the drone gets going from rest, add up to at least SITL's over the
+    two plans and are within 0.8-2x on each; the space errors within a factor 1.6 either way."""
+    from pathlib import Path
+
+    from utm4d.vehicle_model import SITL_CARROT, carrot_validation
+
+    got = carrot_validation(Path(__file__).resolve().parents[1] / "flightplans")
+    for key in ("time_mean", "time_max"):
+        model = sum(got[n][key] for n in SITL_CARROT)
+        sitl = sum(ref[key] for ref in SITL_CARROT.values())
+        assert sitl <= model <= 1.5 * sitl, (key, got)
+    for name, ref in SITL_CARROT.items():
+        g = got[name]
+        for key in ("time_mean", "time_max"):
+            assert 0.8 * ref[key] <= g[key] <= 2.0 * ref[key], (name, key, g[key], ref[key])
+        assert ref["space_mean"] / 1.6 <= g["space_mean"] <= 1.6 * ref["space_mean"], (name, g)

@@ -334,16 +334,17 @@ class ResponseModel:
         return np.array([pair[0], pair[0], pair[1]], dtype=float)
 
 
-#: ``px4``: fitted to the default model's 1-2 m/s steps (``identify_response``: horizontal dead time
-#: 0.33-0.44 s, fast gain 0.77-0.88, tau 0.3-0.5 s, then the drag creep, left to the observer);
+#: ``px4``: fitted to the default model's 1-4 m/s steps (``identify_response``: horizontal dead time
+#: 0.36-0.45 s, fast gain 0.78-0.86, tau 0.38-0.49 s (1.5-2 s windows), then the drag creep, left to the observer;
+#: the prediction uses the 4 m/s step's dead time, what a catch-up commands);
 #: the control law uses a slower tau (0.7 s) than the fit, which is more robust on a vehicle faster
 #: than modelled (SIH_KDV 0.2). Vertical: dead 0.28 s, tau 0.18 s, gain 0.95. Gains tuned on the
 #: PX4-calibrated model (seeds 0-4, straight / turn+climb / mixed-speed plans) and checked on
 #: SIH_KDV 0.2 and the instant vehicle; the model is never the exact simulator.
 #: ``ideal``: the velocity follows the command at once (``--vehicle ideal``).
 RESPONSE_MODELS = (
-    ResponseModel("px4", dead_time=(0.38, 0.28), tau=(0.7, 0.18), gain=(0.8, 0.95), kp=(4.0, 2.0),
-                  kd=(0.0, 0.0), bias_tc=0.2, obs_tau=(0.4, 0.18)),
+    ResponseModel("px4", dead_time=(0.45, 0.28), tau=(0.7, 0.18), gain=(0.8, 0.95), kp=(5.0, 2.0),
+                  kd=(0.0, 0.0), bias_tc=0.1, obs_tau=(0.4, 0.18)),
     ResponseModel("ideal", dead_time=(0.0, 0.0), tau=(1e-3, 1e-3), gain=(1.0, 1.0), kp=(1.5, 1.5),
                   kd=(0.0, 0.0), bias_tc=0.5, obs_tau=(1e-3, 1e-3)),
 )
@@ -407,9 +408,9 @@ class PredictiveFollower(_CurveFollower):
     jerk limits, lag the model lacks: a limit cycle on the lightly damped SIH_KDV 0.2 vehicle); the
     observer adapts the bias only near a steady state (weight 1 / (1 + (|g u - v| / bias_gate)^2));
     over max_speed the along-track part is shortened first (``cross_first``), so a drone catching
-    up at full speed still corrects sideways. The speed cap is the plan's max_speed, as for every
-    follower: on a leg scheduled close to it (mixed_speed: 3.5 of 4 m/s) PX4's drag creep can
-    still make it fall behind by up to 0.5 s.
+    up at full speed still corrects sideways. Speed: the drone flies at most max_speed; while it
+    is slower and the command saturated, the setpoint may exceed max_speed by ``overdrive`` (25 %)
+    to cancel PX4's drag creep (:meth:`_speed_limit`), which halves the catch-up from rest.
     """
 
     name = "predictive"
@@ -417,10 +418,13 @@ class PredictiveFollower(_CurveFollower):
 
     def __init__(self, waypoints, max_speed, lookahead=None, *, models=RESPONSE_MODELS,
                  adapt: bool = True, score_tc: float = 2.0, switch_ratio: float = 0.5,
-                 bias_limit: float = 1.5, bias_gate: float = 0.5, max_correction: float = 0.5,
+                 bias_limit: float = 1.5, bias_gate: float = 0.5, max_correction: float = 0.6,
                  catch_up: float = 1.0, cross_first: bool = True, chord: float = 1.5,
-                 rate_hz: float = 20.0, **kw):
+                 rate_hz: float = 20.0, overdrive: float = 0.25, overdrive_kp: float = 1.0,
+                 **kw):
         super().__init__(waypoints, max_speed, lookahead, **kw)
+        self.overdrive = float(overdrive)  # -, largest setpoint excess as a fraction of max_speed
+        self.overdrive_kp = float(overdrive_kp)  # -, setpoint excess per m/s of speed shortfall
         if not models:
             raise ValueError("at least one response model")
         self.models = tuple(models)
@@ -459,17 +463,32 @@ class PredictiveFollower(_CurveFollower):
         self.pred_tracker = CurveTracker(self.curve, window=max(self.lookahead, 1.0))
         self._pred_anchored = False
 
-    def _cap_cross_first(self, u: np.ndarray, tangent: np.ndarray) -> np.ndarray:
+    def _cap_cross_first(self, u: np.ndarray, tangent: np.ndarray, limit: float) -> np.ndarray:
         """Over max_speed: keep the cross-track part, shorten the along-track part (a drone
         catching up at full speed still corrects sideways; a plain rescale would not). The cross
         part takes at most CROSS_SHARE of max_speed, so the drone always keeps moving along."""
         n = float(np.linalg.norm(u))
-        if n <= self.max_speed:
+        if n <= limit:
             return u
         along = float(u @ tangent)
-        cross = _bounded(u - tangent * along, self.CROSS_SHARE * self.max_speed)
+        cross = _bounded(u - tangent * along, self.CROSS_SHARE * limit)
         nc = float(np.linalg.norm(cross))
-        return cross + tangent * math.copysign(math.sqrt(self.max_speed ** 2 - nc * nc), along)
+        return cross + tangent * math.copysign(math.sqrt(limit ** 2 - nc * nc), along)
+
+    def _speed_limit(self, u: np.ndarray, v: np.ndarray, dt: float) -> float:
+        """Speed limit (m/s) of the velocity *setpoint* for this call.
+
+        PX4's velocity loop under drag reaches a commanded speed only slowly (its integrator creeps:
+        1.6-1.8 m/s after 5 s of a 2 m/s setpoint on SITL), so a drone catching up at a setpoint
+        capped at max_speed flies at 3.3-3.5 of 4 m/s for seconds. max_speed bounds how fast the
+        drone flies, so the setpoint may exceed it by an overdrive of at most ``overdrive`` x
+        max_speed, ``overdrive_kp`` x the measured speed's shortfall from max_speed, while the
+        command is saturated; as the drone's speed reaches max_speed it returns to max_speed (the
+        flown speed stays within max_speed: tests/test_follower.py). ``overdrive`` 0: the plain cap."""
+        if self.overdrive <= 0 or float(np.linalg.norm(u)) <= self.max_speed:
+            return self.max_speed
+        gap = self.max_speed - float(np.linalg.norm(v))  # m/s, > 0 = slower than max_speed
+        return self.max_speed + float(np.clip(self.overdrive_kp * gap, 0.0, self.overdrive * self.max_speed))
 
     def _sent_at(self, tq: np.ndarray) -> np.ndarray:
         """Per axis, the command sent at or before time tq[axis] (zero before the first)."""
@@ -584,9 +603,10 @@ class PredictiveFollower(_CurveFollower):
             need = d_now / left
             if d_now > 1e-6 and need > float(np.linalg.norm(u)):
                 u = to_end * (need / d_now)
+        limit = self._speed_limit(u, v, dt)
         if tangent is not None and self.cross_first:
-            u = self._cap_cross_first(u, tangent)
-        out = self._cap(u)
+            u = self._cap_cross_first(u, tangent, limit)
+        out = cap_velocity(u, limit, self.max_up, self.max_down)
         self._sent_t.append(t)
         self._sent_u.append(out.copy())
         if len(self._sent_t) > 400:  # keep the last seconds (a dead time is < 1 s)

@@ -337,11 +337,13 @@ def table(paths: Sequence[str], seed: int = 0) -> str:
 
 
 def catch_up_floor(waypoints: np.ndarray, max_speed: float, *, seed: int = 0, vehicle: str = "px4",
-                   rate_hz: float = 20.0, params: Any = None) -> dict[str, float]:
-    """How much time error the start from rest costs any follower (a lower-bound estimate).
+                   rate_hz: float = 20.0, params: Any = None,
+                   command_speed: float | None = None) -> dict[str, float]:
+    """How much time error the start from rest costs a follower whose setpoints are capped at
+    ``command_speed`` (default ``max_speed``: the carrot's rule), a lower-bound estimate.
 
-    From rest at the first waypoint at t0, the vehicle model is commanded ``max_speed`` along the
-    curve (the fastest any capped follower may ask for) until the drone first reaches the schedule;
+    From rest at the first waypoint at t0, the vehicle model is commanded ``command_speed`` along
+    the curve until the drone first reaches the schedule;
     the time error is then counted as zero. Returns the catch-up time (s after t0) and the mean of
     |time error| over the plan's duration (s) that this catch-up alone contributes, to compare with
     the Table-1 time error of a real follower.
@@ -363,7 +365,7 @@ def catch_up_floor(waypoints: np.ndarray, max_speed: float, *, seed: int = 0, ve
         area += -err * period
         ahead = c.position_at_s(min(s_now + 1.5, c.length))
         d = ahead - model.position
-        v_cmd = d / max(float(np.linalg.norm(d)), 1e-9) * max_speed
+        v_cmd = d / max(float(np.linalg.norm(d)), 1e-9) * (command_speed or max_speed)
         model.advance(period, velocity_sp=v_cmd)
         t += period
     duration = float(c.t_end - c.t0)
@@ -384,11 +386,16 @@ def _main(argv: Sequence[str] | None = None) -> int:
 
     try:
         if args.floor:
+            from .follower import PredictiveFollower
+
+            od = PredictiveFollower.__init__.__kwdefaults__["overdrive"]
             for p in load_plans(args.plans).plans:
                 f = catch_up_floor(p.waypoints, p.max_speed, seed=args.seed)
+                g = catch_up_floor(p.waypoints, p.max_speed, seed=args.seed, command_speed=(1 + od) * p.max_speed)
                 m = metrics(simulate(p.waypoints, p.max_speed, seed=args.seed), p.waypoints)
-                print(f"{p.id}: catch-up from rest at max speed {f['catch_up_time']:.2f} s, costing a time-error "
-                      f"mean of {f['time_error_mean_floor']:.3f} s over the plan; {DEFAULT_FOLLOWER}: "
+                print(f"{p.id}: catch-up from rest with setpoints at max speed {f['catch_up_time']:.2f} s, costing a "
+                      f"time-error mean of {f['time_error_mean_floor']:.3f} s over the plan; at {1 + od:.2f} x max "
+                      f"speed {g['catch_up_time']:.2f} s, {g['time_error_mean_floor']:.3f} s; {DEFAULT_FOLLOWER}: "
                       f"{m['time_error']['mean']:.3f} s ({m['time_error_after_catch_up']['mean']:.3f} s after its "
                       f"catch-up at {m['catch_up_time']:.2f} s)")
         if args.table:

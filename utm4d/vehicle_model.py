@@ -6,8 +6,9 @@ stage named after what PX4 (mc_pos_control) or its SIH simulator does:
 
     setpoint --dead time--> position P loop (MPC_XY_P, MPC_Z_P) + velocity feed-forward
       --speed limits (MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/_DN)--> velocity PID (MPC_*_VEL_P/I/D_ACC)
-      on a latent velocity estimate --acc limits (MPC_ACC_HOR_MAX, MPC_ACC_UP/DOWN_MAX, tilt)
-      + jerk limit (MPC_JERK_MAX), tracking anti-windup--> attitude / thrust first-order lag
+      on a latent velocity estimate --acc limits (tilt MPC_TILTMAX_AIR, MPC_ACC_UP/DOWN_MAX; and
+      MPC_ACC_HOR_MAX under position control) + jerk limit (MPC_JERK_MAX under position control,
+      the attitude rate MC_ROLLRATE_MAX offboard), tracking anti-windup--> attitude / thrust lag
       --> rigid body: linear drag SIH_KDV/SIH_MASS against the air (mean wind + gusts)
       + a random disturbance acceleration --> ground at z = 0.
 
@@ -22,9 +23,16 @@ horizontal 2 m/s step: dead time 0.3-0.4 s, 63 % in 0.8-1.4 s, 90 % in 1.7-4.2 s
 0.2 s, 63 % in 0.3-0.7 s, 1-6 % overshoot; SIH_KDV 0.2: 63 % in 0.8 s, 90 % in 1.2 s, 2-9 %
 overshoot; velocity lags a smooth command by 0.5-0.7 s horizontally, 0.25-0.35 s vertically;
 holding a position wanders +-0.5-1 m (seeded, bounded). The in-flight disturbance DRIFT_ACC_XY is
-set so that the reference carrot chaser (look-ahead 1.5 m, 20 Hz) gets about SITL's errors on the
-paper's straight plan (SITL: space mean 0.117 / max 0.566 m): ``utm4d track
-flightplans/single.yaml --follower carrot`` gave 0.137 / 0.429 m here.
+set so that the reference carrot chaser (look-ahead 1.5 m, 20 Hz) gets about SITL's space errors.
+
+Second check (:data:`SITL_CARROT`, :func:`carrot_validation`, also printed by ``python -m
+utm4d.vehicle_model``): that carrot chaser's errors on SITL, which command up to max speed from
+rest. Offboard velocity setpoints go straight to PX4's velocity controller, without the
+MPC_ACC_HOR_MAX / MPC_JERK_MAX shaping of its auto modes; a model that applied them (this one
+until 2026-12-14, with shorter delays fitted to the same steps) got the small steps right but
+was too slow from rest: carrot time error 0.111 / 0.811 s on the straight plan vs SITL's 0.065 /
+0.555 s. Now (median of seeds 0-2): straight 0.092 / 0.671 s, turn + climb 0.123 / 0.675 s vs SITL
+0.144 / 0.682 s; over both plans still slower than SITL, never more ideal (a test).
 """
 
 from __future__ import annotations
@@ -66,17 +74,18 @@ class PX4Params:
     MPC_TILTMAX_AIR: float = 45.0  # deg, tilt limit (caps horizontal acceleration at g*tan)
     MPC_LAND_SPEED: float = 0.7  # m/s, descent speed when landing
     MPC_TKO_SPEED: float = 1.5  # m/s, climb speed when taking off
+    MC_ROLLRATE_MAX: float = 220.0  # deg/s, roll/pitch rate limit (bounds how fast tilt can change)
     MIS_TAKEOFF_ALT: float = 2.5  # m, takeoff altitude
     COM_OF_LOSS_T: float = 1.0  # s, offboard setpoint loss timeout (used by the mock)
     # --- PX4 SIH simulator ---
     SIH_KDV: float = 1.0  # N/(m/s), linear translational drag
     SIH_MASS: float = 1.0  # kg
     # --- model-only terms (not PX4 parameters) ---
-    DEAD_TIME_XY: float = 0.10  # s, command-to-response transport delay, horizontal
+    DEAD_TIME_XY: float = 0.22  # s, command-to-response transport delay, horizontal
     DEAD_TIME_Z: float = 0.03  # s, command-to-response transport delay, vertical
-    ATT_TAU_XY: float = 0.14  # s, attitude (tilt) first-order lag: acc setpoint -> achieved acc
+    ATT_TAU_XY: float = 0.18  # s, attitude (tilt) first-order lag: acc setpoint -> achieved acc
     THR_TAU_Z: float = 0.05  # s, thrust first-order lag, vertical
-    EST_DELAY_XY: float = 0.27  # s, in-loop latency of the velocity estimate the controller sees
+    EST_DELAY_XY: float = 0.18  # s, in-loop latency of the velocity estimate the controller sees
     EST_DELAY_Z: float = 0.1  # s, same, vertical
     ARW_GAIN_XY: float = 2.0  # -, tracking anti-windup: the integrator sees the error minus
     ARW_GAIN_Z: float = 1.0  # -   (ARW_GAIN / P) * the acceleration cut by the acc/jerk limits
@@ -279,7 +288,7 @@ class VehicleModel:
             vx, vy, vz = sx, sy, sz
         else:
             vx, vy, vz = self._dynamics(h, (sx, sy, sz), (vx, vy, vz), nz, a_dr, b_dr, a_gu, b_gu,
-                                        f_xy, f_z)
+                                        f_xy, f_z, offboard=not pos_xy)
         px, py, pz = px + vx * h, py + vy * h, pz + vz * h
         # ground at z = 0: cannot go below, no sliding, integrators of a landed PX4 reset
         if pz <= 0.0 and vz <= 0.0:
@@ -298,8 +307,10 @@ class VehicleModel:
             self._gnss_v = a_gn * self._gnss_v + b_gn * sv * np.array(nz[12:15])
         self.time += h
 
-    def _dynamics(self, h, vsp, vel, nz, a_dr, b_dr, a_gu, b_gu, f_xy, f_z):
+    def _dynamics(self, h, vsp, vel, nz, a_dr, b_dr, a_gu, b_gu, f_xy, f_z, offboard=False):
         """Velocity PID -> acc/jerk limits -> attitude/thrust lag -> rigid body with drag.
+        ``offboard``: the horizontal channel follows an offboard velocity setpoint (no position
+        control), which PX4 does not pass through MPC_ACC_HOR_MAX / MPC_JERK_MAX.
         Returns the new true velocity (ENU m/s)."""
         par = self.params
         # the controller sees the velocity (and its derivative) EST_DELAY_* late
@@ -318,12 +329,16 @@ class VehicleModel:
         vi = self._vel_int
         err = [vsp[i] - ve[i] for i in range(3)]
         acc_des = [kp[i] * err[i] + vi[i] - kd[i] * de[i] for i in range(3)]
-        # Horizontally MPC_ACC_HOR_MAX caps the transient (P + D) part; the integrator, which holds
-        # the trim against drag and wind, may use up to the tilt limit g*tan(MPC_TILTMAX_AIR), so
-        # top speed in still air is g*tan(tilt) / (SIH_KDV/SIH_MASS) as in SIH.
+        # Under position control (hold, takeoff, land: PX4's auto flight tasks) MPC_ACC_HOR_MAX caps
+        # the transient (P + D) part horizontally and MPC_JERK_MAX its rate; PX4 feeds *offboard*
+        # velocity setpoints straight to the velocity controller, with neither (PX4-Autopilot
+        # #27612, #18033; PR #20323 to add one was not merged): there only the tilt limit and the
+        # attitude rate limit bound the acceleration. The integrator, which holds the trim against
+        # drag and wind, may use up to the tilt limit g*tan(MPC_TILTMAX_AIR), so top speed in still
+        # air is g*tan(tilt) / (SIH_KDV/SIH_MASS) as in SIH.
         tx, ty = acc_des[0] - vi[0], acc_des[1] - vi[1]
         n = math.hypot(tx, ty)
-        if n > par.MPC_ACC_HOR_MAX:
+        if n > par.MPC_ACC_HOR_MAX and not offboard:
             tx, ty = tx * par.MPC_ACC_HOR_MAX / n, ty * par.MPC_ACC_HOR_MAX / n
         cap = [vi[0] + tx, vi[1] + ty, acc_des[2]]  # after the P-part cap, before the limits
         a_tilt = G * math.tan(math.radians(par.MPC_TILTMAX_AIR))
@@ -332,11 +347,13 @@ class VehicleModel:
         if n > a_tilt:
             lim[0], lim[1] = lim[0] * a_tilt / n, lim[1] * a_tilt / n
         lim[2] = min(par.MPC_ACC_UP_MAX, max(-par.MPC_ACC_DOWN_MAX, lim[2]))
-        # jerk limit on the acceleration setpoint
+        # jerk limit on the acceleration setpoint; offboard, horizontally, only how fast the tilt
+        # can change (MC_ROLLRATE_MAX: d(g tan(tilt))/dt ~ g * rate near hover)
         dj = par.MPC_JERK_MAX * h
+        dj_xy = G * math.radians(par.MC_ROLLRATE_MAX) * h if offboard else dj
         asp = self._acc_sp
-        for i in range(3):
-            asp[i] += min(dj, max(-dj, lim[i] - asp[i]))
+        for i, d in ((0, dj_xy), (1, dj_xy), (2, dj)):
+            asp[i] += min(d, max(-d, lim[i] - asp[i]))
         # anti-windup: the integrator sees the error the capped P part stands for, minus PX4's
         # tracking term (ARW_GAIN / P) * the acceleration the tilt/thrust and jerk limits cut off;
         # the trim stays within the limits
@@ -487,9 +504,49 @@ def calibration_report(params: PX4Params | None = None) -> dict[str, float]:
     }
 
 
+#: The issue's reference run on PX4 SITL (SIH quad, default parameters): a plain carrot chaser,
+#: look-ahead 1.5 m, 20 Hz, linear curve, errors over the plan's duration (m, s). A second check of
+#: the calibration, independent of the step figures: it commands up to max speed from rest, where
+#: the acceleration the model allows matters. plan file (flightplans/) -> figure -> SITL value
+SITL_CARROT: dict[str, dict[str, float]] = {
+    "single.yaml": {"space_mean": 0.117, "space_max": 0.566, "time_mean": 0.065, "time_max": 0.555},
+    "turn_climb.yaml": {"space_mean": 0.206, "space_max": 1.239, "time_mean": 0.144, "time_max": 0.682},
+}
+
+
+def carrot_validation(plans_dir, params: PX4Params | None = None, seeds=(0, 1, 2)) -> dict[str, dict[str, float]]:
+    """The model's values of :data:`SITL_CARROT`: the same carrot chaser flown offline on the
+    model from rest at the first waypoint, median over ``seeds``."""
+    from pathlib import Path
+
+    from .plans import load_plans
+    from .tracking import metrics, simulate
+
+    out = {}
+    for name in SITL_CARROT:
+        p = load_plans([Path(plans_dir) / name]).plans[0]
+        rows = []
+        for seed in seeds:
+            m = metrics(simulate(p.waypoints, p.max_speed, "carrot", lookahead=1.5, seed=seed,
+                                 params=params), p.waypoints)
+            rows.append([m["space_error"]["mean"], m["space_error"]["max"], m["time_error"]["mean"],
+                         m["time_error"]["max"]])
+        med = np.median(np.array(rows), axis=0)
+        out[name] = dict(zip(("space_mean", "space_max", "time_mean", "time_max"), map(float, med)))
+    return out
+
+
 if __name__ == "__main__":  # python -m utm4d.vehicle_model: model vs. PX4 SITL figures
     got = calibration_report()
     print(f"{'figure':18s} {'model':>8s}   {'PX4 SITL':>13s}")
     for key, (lo_, hi_, what) in SITL_FIGURES.items():
         ok = "ok" if lo_ <= got[key] <= hi_ else "OUT"
         print(f"{key:18s} {got[key]:8.3f}   {lo_:5.2f} .. {hi_:5.2f}  {ok:3s} {what}")
+    from pathlib import Path
+
+    plans_dir = Path(__file__).resolve().parents[1] / "flightplans"
+    if all((plans_dir / n).is_file() for n in SITL_CARROT):
+        print("\ncarrot chaser (look-ahead 1.5 m, 20 Hz), median of seeds 0-2   model   PX4 SITL")
+        for name, got_c in carrot_validation(plans_dir).items():
+            for key, ref in SITL_CARROT[name].items():
+                print(f"{name:16s} {key:11s} {got_c[key]:8.3f}   {ref:8.3f}")
