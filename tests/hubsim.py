@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from utm4d.hub_client import HubClient
-from utm4d.plans import position_at
+from utm4d.plans import Plan, plan_from_dict, position_at
 
 
 class SimDrone:
@@ -48,3 +48,15 @@ def stop_processes(procs: list[subprocess.Popen]) -> None:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(5)
+
+
+def crossing_pair() -> tuple[Plan, Plan]:
+    """Two drones at 4 m/s, 10 m up: ``hi`` (priority 1) flies east along y = 0 for 24 s; ``lo``
+    (priority 0) flies parallel at y = 12 but dips to 2 m from hi at t = 16 s."""
+    origin = {"lat": 37.41, "lon": -6.0, "alt": 0.0}
+    hi = plan_from_dict({"id": "hi", "priority": 1, "max_speed": 4.0, "origin": origin,
+                         "waypoints": [[10.0 * k, 0.0, 10.0, 4.0 * k] for k in range(7)]})
+    lo = plan_from_dict({"id": "lo", "priority": 0, "max_speed": 4.0, "origin": origin,
+                         "waypoints": [[0, 12, 10, 0], [30, 12, 10, 12], [40, 2, 10, 16], [50, 12, 10, 20],
+                                       [60, 12, 10, 24]]})
+    return hi, lo

@@ -39,7 +39,7 @@ from utm4d.hub_client import HubClient, drone_link_url
 from utm4d.journal import Journal
 from utm4d.plans import Plan, plan_from_dict, position_at
 
-from hubsim import SimDrone
+from hubsim import SimDrone, crossing_pair
 
 TOKENS = {"hi": "token-of-hi-0123456789", "lo": "token-of-lo-0123456789", "x": "token-of-x-0123456789"}
 DELTA, TAU, MARGIN = 4.0, 0.5, 0.5
@@ -537,12 +537,7 @@ async def test_fly_with_hub_swaps_the_plan_mid_flight(tmp_path):
     from utm4d.hub_client import flight_link
     from utm4d.mock_vehicle import MockVehicle, fleet_configs
 
-    origin = {"lat": 37.41, "lon": -6.0, "alt": 0.0}
-    hi = plan_from_dict({"id": "hi", "priority": 1, "max_speed": 4.0, "origin": origin,
-                         "waypoints": [[10.0 * k, 0.0, 10.0, 4.0 * k] for k in range(7)]})
-    lo = plan_from_dict({"id": "lo", "priority": 0, "max_speed": 4.0, "origin": origin,  # 2 m from hi at t = 16
-                         "waypoints": [[0, 12, 10, 0], [30, 12, 10, 12], [40, 2, 10, 16], [50, 12, 10, 20],
-                                       [60, 12, 10, 24]]})
+    hi, lo = crossing_pair()
     delta, t_end = 5.0, 24.0
     # horizon 8 s: the conflict (within delta + margin from t = 13.2 s) is first seen in flight
     cfg = HubConfig(safety_distance=delta, tau=1.0, horizon=8.0, margin=2.0)

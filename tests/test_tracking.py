@@ -381,13 +381,12 @@ def test_catch_up_floor_bounds_the_time_error_from_rest():
     speed can avoid on the PX4 model (and almost none on an instant vehicle): the carrot pays it;
     the default follower, whose setpoints may exceed max speed by its overdrive while the drone
     is slower, beats that floor and sits above the one of its own setpoint limit."""
-    from utm4d.follower import PredictiveFollower
+    from utm4d.follower import DEFAULT_OVERDRIVE as od
     from utm4d.tracking import catch_up_floor, metrics, simulate
 
     plan = load_plans([ROOT / "flightplans" / "single.yaml"]).plans[0]
     px4 = catch_up_floor(plan.waypoints, plan.max_speed, seed=0)
     ideal = catch_up_floor(plan.waypoints, plan.max_speed, seed=0, vehicle="ideal")
-    od = PredictiveFollower.__init__.__kwdefaults__["overdrive"]
     fast = catch_up_floor(plan.waypoints, plan.max_speed, seed=0, command_speed=(1 + od) * plan.max_speed)
     assert 3.0 < px4["catch_up_time"] < 10.0 and 0.03 < px4["time_error_mean_floor"] < 0.15
     assert ideal["time_error_mean_floor"] < 0.2 * px4["time_error_mean_floor"]

@@ -378,6 +378,7 @@ def _bounded(v: np.ndarray, limit: float) -> np.ndarray:
     return v * (limit / n) if n > limit else v
 
 
+DEFAULT_OVERDRIVE = 0.25  # -, predictive follower's largest setpoint excess over max_speed (fraction)
 END_BRAKING = 0.5  # m/s^2, predictive follower's approach to the final waypoint after the plan's end
 
 
@@ -420,7 +421,7 @@ class PredictiveFollower(_CurveFollower):
                  adapt: bool = True, score_tc: float = 2.0, switch_ratio: float = 0.5,
                  bias_limit: float = 1.5, bias_gate: float = 0.5, max_correction: float = 0.6,
                  catch_up: float = 1.0, cross_first: bool = True, chord: float = 1.5,
-                 rate_hz: float = 20.0, overdrive: float = 0.25, overdrive_kp: float = 1.0,
+                 rate_hz: float = 20.0, overdrive: float = DEFAULT_OVERDRIVE, overdrive_kp: float = 1.0,
                  **kw):
         super().__init__(waypoints, max_speed, lookahead, **kw)
         self.overdrive = float(overdrive)  # -, largest setpoint excess as a fraction of max_speed
@@ -464,9 +465,9 @@ class PredictiveFollower(_CurveFollower):
         self._pred_anchored = False
 
     def _cap_cross_first(self, u: np.ndarray, tangent: np.ndarray, limit: float) -> np.ndarray:
-        """Over max_speed: keep the cross-track part, shorten the along-track part (a drone
+        """Over ``limit`` (m/s): keep the cross-track part, shorten the along-track part (a drone
         catching up at full speed still corrects sideways; a plain rescale would not). The cross
-        part takes at most CROSS_SHARE of max_speed, so the drone always keeps moving along."""
+        part takes at most CROSS_SHARE of the limit, so the drone always keeps moving along."""
         n = float(np.linalg.norm(u))
         if n <= limit:
             return u
@@ -475,7 +476,7 @@ class PredictiveFollower(_CurveFollower):
         nc = float(np.linalg.norm(cross))
         return cross + tangent * math.copysign(math.sqrt(limit ** 2 - nc * nc), along)
 
-    def _speed_limit(self, u: np.ndarray, v: np.ndarray, dt: float) -> float:
+    def _speed_limit(self, u: np.ndarray, v: np.ndarray) -> float:
         """Speed limit (m/s) of the velocity *setpoint* for this call.
 
         PX4's velocity loop under drag reaches a commanded speed only slowly (its integrator creeps:
@@ -603,7 +604,7 @@ class PredictiveFollower(_CurveFollower):
             need = d_now / left
             if d_now > 1e-6 and need > float(np.linalg.norm(u)):
                 u = to_end * (need / d_now)
-        limit = self._speed_limit(u, v, dt)
+        limit = self._speed_limit(u, v)
         if tangent is not None and self.cross_first:
             u = self._cap_cross_first(u, tangent, limit)
         out = cap_velocity(u, limit, self.max_up, self.max_down)

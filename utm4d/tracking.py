@@ -386,9 +386,8 @@ def _main(argv: Sequence[str] | None = None) -> int:
 
     try:
         if args.floor:
-            from .follower import PredictiveFollower
+            from .follower import DEFAULT_OVERDRIVE as od
 
-            od = PredictiveFollower.__init__.__kwdefaults__["overdrive"]
             for p in load_plans(args.plans).plans:
                 f = catch_up_floor(p.waypoints, p.max_speed, seed=args.seed)
                 g = catch_up_floor(p.waypoints, p.max_speed, seed=args.seed, command_speed=(1 + od) * p.max_speed)
