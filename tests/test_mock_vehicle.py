@@ -136,10 +136,12 @@ async def test_message_interval_request_message_and_param_echo(raw):
     vehicle, gcs = raw
     # faster LOCAL_POSITION_NED: count over 1 s at 10 Hz
     assert await gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e5) == 0
+    await asyncio.sleep(0.2)
     t0 = time.monotonic()
     await asyncio.sleep(1.0)
-    n = sum(1 for t, m in gcs.messages if t >= t0 and m.get_type() == "LOCAL_POSITION_NED")
-    assert 8 <= n <= 12
+    t_end = time.monotonic()  # a loaded machine may oversleep: count a rate, not a number
+    n = sum(1 for t, m in gcs.messages if t0 <= t <= t_end and m.get_type() == "LOCAL_POSITION_NED")
+    assert 8.0 <= n / (t_end - t0) <= 12.0
     # off
     assert await gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, -1) == 0
     await asyncio.sleep(0.1)
@@ -249,13 +251,16 @@ async def test_mavsdk_arm_denied_then_takeoff_and_land():
     """Real MAVSDK: arm refused until pre-arm checks pass; takeoff to MIS_TAKEOFF_ALT; land and
     auto-disarm."""
     port = free_udp_port()
-    vehicle = MockVehicle(MockConfig(target_port=port, armable_after_s=2.0, seed=2))
+    vehicle = MockVehicle(MockConfig(target_port=port, armable_after_s=5.0, seed=2))
     await vehicle.start()
     link = VehicleLink(f"udpin://127.0.0.1:{port}", name="t")
     try:
-        # connect() waits for armable; first try arming before that through the raw plugin
-        link_task = asyncio.create_task(link.connect(10.0))
-        await asyncio.sleep(1.0)
+        # connect() waits for armable; first try arming before that through the raw plugin, as soon
+        # as discovery has made it (polled: discovery takes longer on a loaded machine)
+        link_task = asyncio.create_task(link.connect(15.0))
+        deadline = time.monotonic() + 4.0
+        while link.action is None and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
         assert link.action is not None and not vehicle.armable
         with pytest.raises(VehicleError, match="COMMAND_DENIED"):
             await link.arm()
