@@ -111,8 +111,17 @@ def test_static_files_ship_inside_the_package_and_need_no_network():
     for p in WEB_DIR.iterdir():
         text = p.read_text()
         assert "http://" not in text.replace("http://www.w3.org/2000/svg", "") and "https://" not in text, p.name
-    pyproject = (ROOT / "pyproject.toml").read_text()
-    assert '"web/*"' in pyproject  # package data: the page is in the wheel
+    # package data: every file of the page (and of the embedded demo plans) is in the wheel
+    import fnmatch
+    import tomllib
+
+    setup = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert "utm4d*" in setup["packages"]["find"]["include"] and setup["packages"]["find"]["namespaces"]
+    data = setup["package-data"]
+    for d in (WEB_DIR, ROOT / "utm4d" / "data" / "inflight"):
+        package = ".".join(d.relative_to(ROOT).parts)
+        files = [p.name for p in d.iterdir() if p.is_file()]
+        assert files and all(any(fnmatch.fnmatch(f, pat) for pat in data.get(package, [])) for f in files), package
 
 
 class _FakeConn:
