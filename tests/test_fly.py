@@ -28,6 +28,7 @@ from utm4d.flight import fly, parse_start_at
 from utm4d.mock_vehicle import MockVehicle, fleet_configs
 from utm4d.plans import Origin, Plan, load_plans
 from utm4d.tracking import metrics, simulate
+from utm4d.vehicle_link import VehicleError
 
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -133,6 +134,16 @@ async def test_single_plan_over_the_link_matches_offline_track(follower):
 
 
 @pytest.mark.slow
+async def test_a_plan_over_before_the_first_waypoint_is_reached_is_an_error_not_completed():
+    """The 6 s plan began 4 s ago: arming and take-off (> 5 s) outlast its last 2 s, so the flight
+    must say so (and land), not report an empty flight as completed."""
+    plan = short_plan()
+    start = datetime.now(timezone.utc) - timedelta(seconds=4.0)
+    with pytest.raises(VehicleError, match=r"plan short ended [0-9.]+ s before the drone reached its first waypoint"):
+        await _fly_with_mock(plan, follower="carrot", start_at=start)
+
+
+@pytest.mark.slow
 async def test_three_vehicles_at_once_share_one_clock():
     plans = load_plans([PLANS / f"uav{i}.yaml" for i in range(3)]).plans
     base = free_udp_port()
@@ -213,7 +224,7 @@ def test_cli_sim_and_fly_log_json_plot_and_sigint(tmp_path):
     try:
         csv, plots = tmp_path / "log.csv", tmp_path / "plots"
         fly_ = utm4d("fly", str(plan_file), "--connect", f"udpin://127.0.0.1:{port}", "--json",
-                     "--log", str(csv), "--plot", str(plots), "--follower", "carrot", "--start-at", "+12")
+                     "--log", str(csv), "--plot", str(plots), "--follower", "carrot", "--start-at", "+20")
         out, err = fly_.communicate(timeout=90)
         assert fly_.returncode == 0, err
         doc = json.loads(out)
