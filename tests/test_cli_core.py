@@ -267,3 +267,36 @@ def test_resolve_continuous_mode_clears_losses_between_samples(tmp_path, capsys)
     for mode in ("continuous", "exhaustive"):
         rc, out, _ = run(["detect", tmp_path / "cont", "--mode", mode, "--json"], capsys)
         assert rc == 0 and json.loads(out)["conflicts"] == []
+
+
+def test_resolve_altitude_band(tmp_path, capsys):
+    """Vertical resolution of a crossing 10 m under a higher-priority drone, 20 m up: by default
+    (floor at ENU z 0) over it, with ``--min-altitude none`` the paper's rule goes underground, and
+    a band that fits neither side turns the move horizontal. A reversed band: exit 2, nothing written."""
+    doc = {
+        "params": {"delta": 50.0, "tau": 5.0},
+        "plans": [
+            {"id": "east", "priority": 1, "max_speed": 20.0, "waypoints": [[-250, 0, 30, 0], [250, 0, 30, 50]]},
+            {"id": "north", "priority": 0, "max_speed": 20.0, "waypoints": [[0, -250, 20, 0], [0, 250, 20, 50]]},
+        ],
+    }
+    f = tmp_path / "s.yaml"
+    f.write_text(yaml.safe_dump(doc))
+
+    def lowest_highest(out_dir):
+        wp = load_plans([out_dir / "north.yaml"]).plans[0].waypoints
+        return float(wp[:, 2].min()), float(wp[:, 2].max())
+
+    for name, extra in (("free", ["--min-altitude", "none"]), ("default", []),
+                        ("band", ["--min-altitude", "5", "--max-altitude", "60"])):
+        rc, out, _ = run(["resolve", f, "-o", tmp_path / name, "--json", "--direction", "vertical",
+                          "--mode", "continuous", *extra], capsys)
+        assert rc == 0 and json.loads(out)["remaining_conflicts"] == 0, out
+    assert lowest_highest(tmp_path / "free")[0] < 0.0
+    lo, hi = lowest_highest(tmp_path / "default")
+    assert lo >= 0.0 and hi > 30.0 + 50.0
+    lo, hi = lowest_highest(tmp_path / "band")
+    assert (lo, hi) == (20.0, 20.0)  # sideways
+    rc, _, err = run(["resolve", f, "-o", tmp_path / "bad", "--min-altitude", "50", "--max-altitude", "40"], capsys)
+    assert rc == 2 and "--min-altitude 50 must be below --max-altitude 40" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "bad").exists()

@@ -44,7 +44,7 @@ def assert_feasible(traffic, points, offsets=None):
 
 
 @st.composite
-def scenarios(draw, n_min=2, n_max=6, box=300.0, priorities=(0, 1, 2)):
+def scenarios(draw, n_min=2, n_max=6, box=300.0, priorities=(0, 1, 2), max_speed=20.0):
     """Straight-line plans crossing a small box at <= 10 m/s (half of max_speed 20), random phases."""
     n = draw(st.integers(n_min, n_max))
     coord = st.floats(0.0, box, allow_nan=False)
@@ -56,7 +56,7 @@ def scenarios(draw, n_min=2, n_max=6, box=300.0, priorities=(0, 1, 2)):
         dur = max(draw(st.floats(20.0, 60.0)), np.linalg.norm(b - a) / 10.0)
         wps.append(straight(a, b, t0, t0 + dur))
         prio.append(draw(st.sampled_from(priorities)))
-    return traffic_of(wps, prio)
+    return traffic_of(wps, prio, max_speed)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -433,3 +433,84 @@ def test_continuous_two_plans(traffic):
     assert res.remaining.shape[0] == 0, res.unresolved  # two plans at half max_speed: always clear
     assert_feasible(traffic, res.points)
     np.testing.assert_array_equal(res.points[:, 3], traffic.points[:, 3])
+
+
+# ----------------------------------------------------------------------------------------------
+# Altitude band: no revision takes a waypoint below the floor or above the ceiling
+
+
+def in_band(original: np.ndarray, revised: np.ndarray, lo: float, hi: float) -> bool:
+    """Every waypoint within [lo, hi], or no further out than it was (a plan may start below)."""
+    z0, z = original[:, 2], revised[:, 2]
+    return bool(((z >= np.minimum(lo, z0) - 1e-9) & (z <= np.maximum(hi, z0) + 1e-9)).all())
+
+
+@pytest.mark.parametrize("resolver", [dc.resolve_geometric, dc.resolve_continuous])
+def test_vertical_push_goes_over_the_partner_rather_than_under_the_floor(resolver):
+    # the low-priority plan crosses 10 m below the high one: vertically it would be pushed down
+    # to 60 - 50 = 10 m; with a 30 m floor it must go over the partner instead
+    tr = crossing_pair(priority=(0, 1), z=(60.0, 70.0))
+    free = resolver(tr, DELTA, TAU, direction="vertical", detector=detect_exhaustive)
+    assert free.remaining.shape[0] == 0 and free.points[tr.owner == 0, 2].min() < 30.0  # would dive
+    res = resolver(tr, DELTA, TAU, direction="vertical", detector=detect_exhaustive,
+                   altitude_limits=(30.0, None))
+    assert res.remaining.shape[0] == 0, res.unresolved
+    assert detect_exhaustive(res.points, tr.owner, DELTA, TAU).shape[0] == 0
+    assert in_band(tr.points, res.points, 30.0, np.inf)
+    mover = res.moved & (tr.owner == 0)
+    assert (res.points[mover, 2] > 70.0).all()  # over the partner
+    np.testing.assert_array_equal(res.points[:, :2], tr.points[:, :2])  # still a vertical manoeuvre
+    assert_feasible(tr, res.points)
+
+
+def test_vertical_push_between_floor_and_ceiling_turns_horizontal():
+    # a 30-90 m band: neither under (10 m) nor over (120 m) the partner fits, so the move is sideways
+    tr = crossing_pair(priority=(0, 1), z=(60.0, 70.0))
+    res = dc.resolve_geometric(tr, DELTA, TAU, direction="vertical", detector=detect_exhaustive,
+                               altitude_limits=(30.0, 90.0))
+    assert res.remaining.shape[0] == 0, res.unresolved
+    assert in_band(tr.points, res.points, 30.0, 90.0)
+    np.testing.assert_array_equal(res.points[:, 2], tr.points[:, 2])
+    assert res.moved[tr.owner == 0].any() and not res.moved[tr.owner == 1].any()
+
+
+def test_joint_push_keeps_above_the_floor():
+    # the mover is below and beside its partner: the joint push points down and sideways
+    a = straight((0, 250, 40), (500, 250, 40), 0, 50)
+    b = straight((250, 0, 60), (250, 500, 60), 0, 50)
+    tr = traffic_of([a, b], [0, 1])
+    free = dc.resolve_geometric(tr, DELTA, TAU, detector=detect_exhaustive)
+    assert free.points[tr.owner == 0, 2].min() < 35.0
+    res = dc.resolve_geometric(tr, DELTA, TAU, detector=detect_exhaustive, altitude_limits=(35.0, None))
+    assert res.remaining.shape[0] == 0, res.unresolved
+    assert in_band(tr.points, res.points, 35.0, np.inf)
+    assert_feasible(tr, res.points)
+
+
+def test_a_plan_starting_below_the_floor_is_not_pushed_further_down():
+    # take-off from the ground (z = 0) under a hovering high-priority drone, 20 m floor
+    a = resample(np.array([[0, 0, 0.0, 0], [0, 0, 40.0, 20], [200, 0, 40.0, 40]]), TAU)
+    b = resample(np.array([[0, 0, 45.0, 0], [0, 0, 45.0, 40]]), TAU)
+    tr = traffic_of([a, b], [0, 1])
+    res = dc.resolve_geometric(tr, DELTA, TAU, detector=detect_exhaustive, altitude_limits=(20.0, None))
+    assert in_band(tr.points, res.points, 20.0, np.inf)
+    assert res.moved.any()
+
+
+@SETTINGS
+@given(scenarios(max_speed=12.0), st.sampled_from(dc.DIRECTIONS), st.floats(20.0, 60.0), st.floats(80.0, 140.0))
+def test_altitude_band_property(traffic, direction, lo, hi):
+    """Near max_speed (12 m/s for <= 10 m/s cruise) the displacements are tapered over neighbours,
+    which must stay in the band too."""
+    res = dc.resolve_geometric(traffic, DELTA, TAU, direction=direction, detector=detect_exhaustive,
+                               altitude_limits=(lo, hi))
+    assert in_band(traffic.points, res.points, lo, hi)
+    oracle = detect_exhaustive(res.points, traffic.owner, DELTA, TAU)
+    np.testing.assert_array_equal(res.remaining, oracle)  # the report stays honest
+    assert_feasible(traffic, res.points)
+    np.testing.assert_array_equal(res.points[:, 3], traffic.points[:, 3])
+
+
+def test_altitude_limits_validated():
+    with pytest.raises(ValueError, match="lowest < highest"):
+        dc.resolve_geometric(crossing_pair(), DELTA, TAU, altitude_limits=(50.0, 40.0))

@@ -283,6 +283,32 @@ def test_cycle_moves_only_connected_lower_priority_drones():
     assert res.events and res.revised == {} and res.unresolved == [(0, 1)]
 
 
+@pytest.mark.parametrize("mode", ["continuous", "waypoint"])
+def test_cycle_never_sends_a_drone_below_the_minimum_altitude(mode):
+    """lo crosses 1 m under hi, 2 m above the origin: pushed vertically it would go underground
+    (3 - 4.5 m); the hub's default floor (ENU z 0) sends it over hi instead."""
+    from utm4d.hub import DroneSnapshot, monitoring_cycle
+
+    hi, lo = straight("hi", 1, (0, -12, 3), (0, 12, 3)), straight("lo", 0, (-12, 0, 2), (12, 0, 2))
+    snaps = [DroneSnapshot("hi", 1, 6.0, hi.waypoints, 0.0, None, True),
+             DroneSnapshot("lo", 0, 6.0, lo.waypoints, 0.0, None, True)]
+    t = np.linspace(0, 8, 801)
+    for floor in (None, 0.0):
+        cfg = HubConfig(safety_distance=DELTA, tau=TAU, horizon=10.0, margin=MARGIN, direction="vertical",
+                        mode=mode, min_altitude=floor)
+        res = monitoring_cycle(snaps, -0.5, cfg)
+        assert list(res.revised) == [1] and res.unresolved == []
+        new = res.revised[1]
+        if mode == "continuous":  # (the waypoint rule may leave the flown distance closer)
+            d = np.linalg.norm(position_at(hi.waypoints, t) - position_at(new, t), axis=1)
+            assert d.min() >= DELTA + MARGIN - 0.05
+        if floor is None:
+            assert new[:, 2].min() < 0.0  # the paper's rule alone digs in
+        else:
+            assert new[:, 2].min() >= 0.0 and new[:, 2].max() > 3.0 + DELTA  # over hi
+    assert HubConfig().min_altitude == 0.0
+
+
 def test_cycle_reports_losses_between_waypoints():
     """The paper's crossing (flightplans/uav0, uav1; delta 10 m, tau 5 s): whatever the resolution
     does, a closest approach below delta between the revised waypoints is reported, and only then."""

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from typing import Any, Callable, Sequence
 
@@ -75,6 +76,37 @@ def _add_monitoring_options(p: argparse.ArgumentParser) -> None:
         "--mode", choices=["waypoint", "continuous", "exhaustive"], default="waypoint", help="detector"
     )
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+
+
+DEFAULT_MIN_ALTITUDE = 0.0  # m, ENU z: revisions never send a drone below the plans' origin altitude
+
+
+def _altitude(text: str) -> float | None:
+    """``--min-altitude`` / ``--max-altitude`` value: metres of ENU z, or ``none`` for no bound."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected metres or 'none', got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite altitude, got {text!r}")
+    return v
+
+
+def _add_altitude_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--min-altitude", type=_altitude, default=DEFAULT_MIN_ALTITUDE, metavar="M|none",
+                   help="revisions keep waypoints at or above this ENU z, m (default 0: the plans' origin "
+                        "altitude; a waypoint already below is never moved further down)")
+    p.add_argument("--max-altitude", type=_altitude, default=None, metavar="M|none",
+                   help="revisions keep waypoints at or below this ENU z, m (default none)")
+
+
+def altitude_limits(args: argparse.Namespace) -> tuple[float | None, float | None]:
+    lo, hi = args.min_altitude, args.max_altitude
+    if lo is not None and hi is not None and not lo < hi:
+        raise UsageError(f"--min-altitude {lo:g} must be below --max-altitude {hi:g}")
+    return lo, hi
 
 
 # ---------------------------------------------------------------------------------------------
@@ -160,6 +192,7 @@ def cmd_resolve(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise UsageError(f"--cell: {e}") from None
     detector = monitoring.detect_exhaustive if args.mode == "exhaustive" else None
+    limits = altitude_limits(args)
     t0 = time.perf_counter()
     if args.method == "timeshift":
         if args.mode == "continuous":
@@ -167,11 +200,13 @@ def cmd_resolve(args: argparse.Namespace) -> int:
         res = dc.resolve_timeshift(traffic, delta + margin, tau, cell, args.max_iterations, detector)
     elif args.mode == "continuous":
         res = dc.resolve_continuous(
-            traffic, delta, tau, cell, args.direction, args.max_iterations, margin=margin
+            traffic, delta, tau, cell, args.direction, args.max_iterations, margin=margin,
+            altitude_limits=limits,
         )
     else:
         res = dc.resolve_geometric(
-            traffic, delta, tau, cell, args.direction, args.max_iterations, detector, margin=margin
+            traffic, delta, tau, cell, args.direction, args.max_iterations, detector, margin=margin,
+            altitude_limits=limits,
         )
     seconds = time.perf_counter() - t0
     revised = res.revised(traffic)
@@ -342,8 +377,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
                         ("--read-token", "<hidden>", read_token is None or len(read_token) >= 8)):
         if not ok:
             raise UsageError(f"{name}: bad value {v!r}" + (" (at least 8 characters)" if name == "--read-token" else ""))
+    min_altitude, max_altitude = altitude_limits(args)
     config = hubmod.HubConfig(safety_distance=delta, tau=tau, horizon=args.horizon, cell=cell, freeze=args.freeze,
-                              margin=args.margin, mode=args.mode, lost_after=args.lost_after,
+                              margin=args.margin, mode=args.mode, direction=args.direction,
+                              min_altitude=min_altitude, max_altitude=max_altitude, lost_after=args.lost_after,
                               conformance_distance=args.conformance_distance,
                               conformance_offset=args.conformance_offset, rate_limit=args.rate_limit,
                               rate_burst=max(int(2 * args.rate_limit), 4), read_token=read_token)
@@ -418,6 +455,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("resolve", cmd_resolve, "detect and resolve conflicts; write revised plans")
     _add_monitoring_options(p)
     p.add_argument("--direction", choices=["joint", "horizontal", "vertical"], default="joint")
+    _add_altitude_options(p)
     p.add_argument("--method", choices=["geometric", "timeshift"], default="geometric")
     p.add_argument("--max-iterations", type=int, default=100, help="monitoring/resolution rounds")
     p.add_argument("-o", "--out", dest="out_dir", required=True, metavar="OUT_DIR", help="output directory")
@@ -498,6 +536,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["continuous", "waypoint"], default="continuous",
                    help="continuous (default): keep the interpolated plans apart between waypoints too; "
                         "waypoint: the paper's waypoint rule only")
+    p.add_argument("--direction", choices=["joint", "horizontal", "vertical"], default="joint",
+                   help="how revisions push waypoints apart (default joint: along the line joining them)")
+    _add_altitude_options(p)
     p.add_argument("--db", default="utm4d-hub.sqlite", help="SQLite journal (default ./utm4d-hub.sqlite)")
     p.add_argument("--tokens", default="utm4d-tokens.yaml", help="YAML `drone_id: token` (default ./utm4d-tokens.yaml, created if missing)")
     p.add_argument("--add-drone", action="append", metavar="ID", help="add a drone to the tokens file, print its token, exit")

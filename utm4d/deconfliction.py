@@ -158,27 +158,12 @@ def _pair_weights(priority_i, priority_j, blocked_i, blocked_j):
     return wi2, wj2
 
 
-def separation_displacements(
-    points: np.ndarray,
-    owner: np.ndarray,
-    priority: np.ndarray,
-    pairs: np.ndarray,
-    target: float,
-    direction: str = "joint",
-    blocked: np.ndarray | None = None,
+def _pair_pushes(
+    points: np.ndarray, owner: np.ndarray, i: np.ndarray, j: np.ndarray, wi: np.ndarray, wj: np.ndarray,
+    target: float, direction: str,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Displacements (m) that separate every pair to ``target`` metres, one entry per moved row.
-
-    Returns ``rows`` (M,) sorted unique row indices and ``disp`` (M, 3) ENU metres. Each pair is
-    solved independently (paper 3.1.2); a row in several conflicts combines them with
-    :func:`_aggregate`.
-    """
-    if pairs.shape[0] == 0:
-        return np.empty(0, dtype=np.int64), np.empty((0, 3))
-    i, j = pairs[:, 0], pairs[:, 1]
-    if blocked is None:
-        blocked = np.zeros(points.shape[0], dtype=bool)
-    wi, wj = _pair_weights(priority[owner[i]], priority[owner[j]], blocked[i], blocked[j])
+    """Per pair: unit push direction ``u`` (K, 3; j moves along +u, i along -u) and the separation
+    ``s`` (K,) m still needed in that direction to bring the pair ``target`` metres apart."""
     d = points[j, :3] - points[i, :3]
     h = np.hypot(d[:, 0], d[:, 1])
     dz = d[:, 2]
@@ -203,6 +188,66 @@ def separation_displacements(
             u[degenerate] = np.column_stack([np.zeros_like(up), np.zeros_like(up), up])
         else:
             u[degenerate] = _fallback_direction(points, owner, i[degenerate])
+    return u, s
+
+
+def _leaves_altitude_band(
+    points: np.ndarray, i: np.ndarray, j: np.ndarray, wi: np.ndarray, wj: np.ndarray,
+    u: np.ndarray, s: np.ndarray, z_limits: tuple[float, float],
+) -> np.ndarray:
+    """Pairs whose push would take a mover out of ``z_limits`` (ENU z, m), or further out if it
+    already is (a plan may start on the ground below the floor)."""
+    lo, hi = z_limits
+    out = np.zeros(i.shape[0], dtype=bool)
+    for rows, sign, w in ((i, -1.0, wi), (j, 1.0, wj)):
+        z = points[rows, 2]
+        nz = z + sign * w * s * u[:, 2]
+        out |= (w > 0) & ((nz < np.minimum(lo, z) - 1e-9) | (nz > np.maximum(hi, z) + 1e-9))
+    return out
+
+
+def separation_displacements(
+    points: np.ndarray,
+    owner: np.ndarray,
+    priority: np.ndarray,
+    pairs: np.ndarray,
+    target: float,
+    direction: str = "joint",
+    blocked: np.ndarray | None = None,
+    z_limits: tuple[float, float] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Displacements (m) that separate every pair to ``target`` metres, one entry per moved row.
+
+    Returns ``rows`` (M,) sorted unique row indices and ``disp`` (M, 3) ENU metres. Each pair is
+    solved independently (paper 3.1.2); a row in several conflicts combines them with
+    :func:`_aggregate`. With ``z_limits`` (lowest, highest ENU z, m) a push that would take a mover
+    out of that band is replaced: a vertical one by the other side of its partner, then (or a joint
+    one directly) by a horizontal one, which never changes altitude.
+    """
+    if pairs.shape[0] == 0:
+        return np.empty(0, dtype=np.int64), np.empty((0, 3))
+    i, j = pairs[:, 0], pairs[:, 1]
+    if blocked is None:
+        blocked = np.zeros(points.shape[0], dtype=bool)
+    wi, wj = _pair_weights(priority[owner[i]], priority[owner[j]], blocked[i], blocked[j])
+    u, s = _pair_pushes(points, owner, i, j, wi, wj, target, direction)
+    if z_limits is not None and direction != "horizontal":
+        bad = _leaves_altitude_band(points, i, j, wi, wj, u, s, z_limits)
+        if direction == "vertical" and bad.any():
+            # over (or under) the partner instead: twice the vertical gap further. The other
+            # conflicts between the same two plans pass on that side too, or consecutive
+            # waypoints would go one under and one over (beyond max_speed between them).
+            key = owner[i].astype(np.int64) * (int(owner.max()) + 1) + owner[j]
+            fkeys, first = np.unique(key[bad], return_index=True)
+            sense = -np.sign(u[bad, 2])[first]  # the side each flipped plan pair passes on
+            k = np.minimum(np.searchsorted(fkeys, key), fkeys.shape[0] - 1)
+            flip = (fkeys[k] == key) & (np.sign(u[:, 2]) != sense[k]) & (s > 0)
+            dz = np.abs(points[j[flip], 2] - points[i[flip], 2])
+            u[flip], s[flip] = -u[flip], s[flip] + 2.0 * dz
+            bad = _leaves_altitude_band(points, i, j, wi, wj, u, s, z_limits)
+        if bad.any():
+            hu, hs = _pair_pushes(points, owner, i[bad], j[bad], wi[bad], wj[bad], target, "horizontal")
+            u[bad], s[bad] = hu, hs
     rows = np.concatenate([i, j])
     vec = np.concatenate([-(wi * s)[:, None] * u, (wj * s)[:, None] * u])
     keep = np.concatenate([wi, wj]) > 0
@@ -270,8 +315,12 @@ def _apply_feasible(
     disp: np.ndarray,
     frozen: np.ndarray,
     partial: bool = False,
+    z_limits: tuple[float, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Apply ``disp`` at ``rows`` to ``points`` in place, tapering per plan to respect max_speed.
+
+    With ``z_limits`` (ENU z, m) the tapered waypoints are clipped into that band (one below it,
+    e.g. on the ground at the start, is never moved further down).
 
     Returns (applied rows mask over ``rows``, rows to block from now on: the largest displacement of
     every plan that could not be made feasible, such plans keep their previous positions; all rows
@@ -292,6 +341,9 @@ def _apply_feasible(
     limit = np.maximum(traffic.max_speed[own[:-1]] * (1 + SPEED_TOLERANCE), v_orig)
     base = points[R, :3]
     fixed = frozen[R]
+    if z_limits is not None:
+        z_lo = np.minimum(z_limits[0], base[:, 2])
+        z_hi = np.maximum(z_limits[1], base[:, 2])
     n_rows = offsets[own + 1] - offsets[own]  # rows of each row's plan
     width = np.zeros(R.shape[0], dtype=np.int64)
     pending = np.ones(R.shape[0], dtype=bool)  # rows of plans not yet settled
@@ -302,6 +354,8 @@ def _apply_feasible(
         sub = np.flatnonzero(pending)
         Dt = _taper(D[sub], own[sub], width[sub])
         Dt[fixed[sub]] = 0.0
+        if z_limits is not None:
+            Dt[:, 2] = np.clip(base[sub, 2] + Dt[:, 2], z_lo[sub], z_hi[sub]) - base[sub, 2]
         new = base[sub] + Dt
         seg = same[sub[:-1]] & (sub[1:] == sub[:-1] + 1)  # consecutive rows of one plan within sub
         v = np.linalg.norm(np.diff(new, axis=0), axis=1) / dt[sub[:-1]]
@@ -493,6 +547,19 @@ def redetect(
     return np.unique(both, axis=0)
 
 
+def _z_limits(altitude_limits: tuple[float | None, float | None] | None) -> tuple[float, float] | None:
+    """(lowest, highest) ENU z in m from optional bounds; None when neither is set."""
+    if altitude_limits is None:
+        return None
+    lo, hi = altitude_limits
+    if lo is None and hi is None:
+        return None
+    z = (-np.inf if lo is None else float(lo), np.inf if hi is None else float(hi))
+    if not z[0] < z[1]:
+        raise ValueError(f"altitude limits must have lowest < highest, got {lo} and {hi}")
+    return z
+
+
 def resolve_geometric(
     traffic: Traffic,
     safety_distance: float,
@@ -504,6 +571,7 @@ def resolve_geometric(
     frozen: np.ndarray | None = None,
     margin: float = 0.0,
     incremental: bool = True,
+    altitude_limits: tuple[float | None, float | None] | None = None,
 ) -> Resolution:
     """Iterate monitoring -> geometric separation until no conflicts are left or ``max_iterations``.
 
@@ -513,6 +581,8 @@ def resolve_geometric(
     higher-priority plans never move; every revised segment stays within its plan's max_speed.
     After the first round only the neighbourhood of the moved waypoints is checked again
     (``incremental``, same result as a full check: see :func:`redetect`).
+    ``altitude_limits`` (lowest, highest ENU z, m; either None for no bound) keeps every moved
+    waypoint inside that band (see :func:`separation_displacements`); None: no bounds (the paper).
     """
     if direction not in DIRECTIONS:
         raise ValueError(f"direction must be one of {', '.join(DIRECTIONS)}, got {direction!r}")
@@ -520,6 +590,7 @@ def resolve_geometric(
         raise ValueError("safety_distance and tau must be positive, margin non-negative")
     if max_iterations < 0:
         raise ValueError("max_iterations must be non-negative")
+    z_limits = _z_limits(altitude_limits)
     n = traffic.points.shape[0]
     separation = float(safety_distance + margin)
     target = separation * (1 + 1e-9) + SEPARATION_EPSILON
@@ -536,12 +607,12 @@ def resolve_geometric(
     index = _Neighbourhood(traffic.points, separation, tau) if incremental and initial else None
     while pairs.shape[0] and iterations < max_iterations:
         rows, disp = separation_displacements(
-            points, owner, traffic.priority, pairs, target, direction, frozen | infeasible
+            points, owner, traffic.priority, pairs, target, direction, frozen | infeasible, z_limits
         )
         if rows.shape[0] == 0:
             break  # every remaining conflict is between immovable waypoints
         iterations += 1
-        applied, block, changed = _apply_feasible(traffic, points, rows, disp, frozen)
+        applied, block, changed = _apply_feasible(traffic, points, rows, disp, frozen, z_limits=z_limits)
         infeasible[block] = True
         if changed.shape[0]:
             if incremental:
@@ -568,6 +639,7 @@ def _continuous_pushes(
     target: float,
     direction: str,
     blocked: np.ndarray,
+    z_limits: tuple[float, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Displacements that push apart the interpolated plans at the time of each loss's minimum.
 
@@ -586,7 +658,9 @@ def _continuous_pushes(
     vowner = traffic.owner[s0]
     vblocked = blocked[s0] & blocked[s0 + 1]
     pairs = np.column_stack([np.arange(L), np.arange(L, 2 * L)])
-    vrows, vdisp = separation_displacements(virtual, vowner, traffic.priority, pairs, target, direction, vblocked)
+    vrows, vdisp = separation_displacements(
+        virtual, vowner, traffic.priority, pairs, target, direction, vblocked, z_limits
+    )
     rows = np.concatenate([s0[vrows], s0[vrows] + 1])
     return _aggregate(rows, np.vstack([vdisp, vdisp]))
 
@@ -601,6 +675,7 @@ def resolve_continuous(
     detector: Detector | None = None,
     frozen: np.ndarray | None = None,
     margin: float = 0.0,
+    altitude_limits: tuple[float | None, float | None] | None = None,
 ) -> Resolution:
     """Geometric resolution whose interpolated plans also stay >= safety_distance + margin apart.
 
@@ -608,8 +683,10 @@ def resolve_continuous(
     (``monitoring.detect_continuous``): every loss of separation between the linearly interpolated
     plans is pushed apart at its closest approach (same priority, frozen and max_speed rules), until
     both are clear or ``max_iterations`` rounds in all. ``remaining`` holds the waypoint pairs and,
-    for continuous losses, the segment-start rows at the closest approach.
+    for continuous losses, the segment-start rows at the closest approach. ``altitude_limits`` as
+    in :func:`resolve_geometric`.
     """
+    z_limits = _z_limits(altitude_limits)
     separation = float(safety_distance + margin)
     target = separation * (1 + 1e-9) + SEPARATION_EPSILON
     n = traffic.points.shape[0]
@@ -621,7 +698,7 @@ def resolve_continuous(
     while True:
         res = resolve_geometric(
             current, safety_distance, tau, cell, direction, max(0, max_iterations - iterations),
-            detector, frozen, margin,
+            detector, frozen, margin, altitude_limits=altitude_limits,
         )
         iterations += res.iterations
         initial = res.initial_conflicts if initial is None else initial
@@ -629,12 +706,12 @@ def resolve_continuous(
         losses = monitoring.detect_continuous(points, traffic.owner, traffic.offsets, separation, tau, cell)
         if len(losses) == 0 or res.remaining.shape[0] or iterations >= max_iterations:
             break
-        rows, disp = _continuous_pushes(traffic, points, losses, target, direction, frozen)
+        rows, disp = _continuous_pushes(traffic, points, losses, target, direction, frozen, z_limits)
         if rows.shape[0] == 0:
             break
         iterations += 1
         current = traffic.with_points(points)
-        _, _, changed = _apply_feasible(current, points, rows, disp, frozen, partial=True)
+        _, _, changed = _apply_feasible(current, points, rows, disp, frozen, partial=True, z_limits=z_limits)
         current = traffic.with_points(points)
         if changed.shape[0] == 0:
             break  # nothing can move any more: report what is left

@@ -71,6 +71,9 @@ class HubConfig:
     freeze: float | None = None  # s; waypoints closer in time are never moved; None: 2 tau
     margin: float = DEFAULT_MARGIN  # m
     direction: str = "joint"
+    # ENU z band (m) revisions keep moved waypoints in; None: unbounded on that side
+    min_altitude: float | None = 0.0
+    max_altitude: float | None = None
     # "continuous": detect and resolve on the exact closest approach of the interpolated plans
     # (what is flown between waypoints); "waypoint": the paper's waypoint rule only.
     mode: str = "continuous"
@@ -429,6 +432,7 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) ->
             detector=detect,
             frozen=frozen,
             margin=cfg.margin,
+            altitude_limits=(cfg.min_altitude, cfg.max_altitude),
         )
         moved = np.asarray(res.moved, dtype=bool) & ~frozen
         result.iterations = int(res.iterations)
@@ -1120,6 +1124,9 @@ class Hub:
             "horizon": self.config.horizon,
             "margin": self.config.margin,
             "freeze": self.config.freeze_s,
+            "direction": self.config.direction,
+            "min_altitude": self.config.min_altitude,
+            "max_altitude": self.config.max_altitude,
             "cycles": self.cycles,
             "last_cycle": self.last_cycle,
             "drones": drones,
