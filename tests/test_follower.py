@@ -176,3 +176,46 @@ def test_predictive_overdrive_keeps_the_flown_speed_within_max_speed(plan_name, 
     plain = simulate(p.waypoints, p.max_speed, "predictive", noise_m=noise, seed=0, overdrive=0.0)
     assert np.linalg.norm(plain.cmd, axis=1).max() <= p.max_speed + 1e-9
     assert metrics(log, p.waypoints)["time_error"]["mean"] < metrics(plain, p.waypoints)["time_error"]["mean"]
+
+
+def test_predictive_observer_survives_a_link_loss():
+    """A 3 s link loss mid-plan: PX4 keeps the last setpoint for COM_OF_LOSS_T (1 s), then holds
+    position; no commands reach it and the follower is not called. Afterwards the follower must not
+    have read the hold as a velocity bias (it saturated at 1.5 m/s per axis before the observer
+    restarted on gaps), and it must catch up with the schedule."""
+    from pathlib import Path
+
+    from utm4d.plans import load_plans
+    from utm4d.vehicle_model import VehicleModel
+
+    plan = load_plans([Path(__file__).resolve().parents[1] / "flightplans" / "single.yaml"]).plans[0]
+    wp = plan.waypoints
+    f = make_follower("predictive", wp, plan.max_speed, None, rate_hz=20.0)
+    model = VehicleModel(None, position=tuple(wp[0, :3]), seed=0)
+    loss, dt = (12.0, 15.0), 0.05
+    t, cmd, hold = 0.0, np.zeros(3), None
+    before = after = None
+    errors = []
+    while t < wp[-1, 3] + 2.0:
+        if loss[0] <= t < loss[1]:
+            if t - loss[0] < 1.0:  # COM_OF_LOSS_T
+                sp = {"velocity_sp": cmd}
+            else:
+                hold = model.position.copy() if hold is None else hold
+                sp = {"position_sp": hold}
+        else:
+            cmd = np.asarray(f.command(t, model.measured_position(), model.measured_velocity()), float)
+            sp = {"velocity_sp": cmd}
+            if before is None and t >= loss[0] - 0.1:
+                before = f.bias
+            if after is None and t >= loss[1] + 0.2:
+                after = f.bias
+            if loss[1] < t <= wp[-1, 3]:
+                errors.append((t, f.time_error))
+        model.step(dt, **sp)
+        t += dt
+    assert np.abs(after).max() < 0.7 and np.linalg.norm(after - before) < 0.5, (before, after)
+    e = np.array(errors)
+    assert e[:, 1].min() < -1.5  # the loss did put it behind schedule
+    back = e[np.argmax(np.abs(e[:, 1]) < 0.1), 0]
+    assert back - loss[1] < 8.0 and np.abs(e[e[:, 0] > back + 1.0, 1]).max() < 0.3

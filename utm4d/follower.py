@@ -416,6 +416,9 @@ class PredictiveFollower(_CurveFollower):
 
     name = "predictive"
     CROSS_SHARE = 0.5  # -, largest share of max_speed the cross-track part may take at the cap
+    # s between calls beyond which the vehicle is taken not to have followed the commands (a link
+    # loss: PX4 holds position after COM_OF_LOSS_T; a stalled loop): the observer restarts
+    OBSERVER_GAP = 0.5
 
     def __init__(self, waypoints, max_speed, lookahead=None, *, models=RESPONSE_MODELS,
                  adapt: bool = True, score_tc: float = 2.0, switch_ratio: float = 0.5,
@@ -446,6 +449,7 @@ class PredictiveFollower(_CurveFollower):
         self._sent_t: list[float] = []  # plan clock s of every command sent (recent ones)
         self._sent_u: list[np.ndarray] = []  # the commands, ENU m/s
         self._prev: tuple[float, np.ndarray] | None = None
+        self._observe_from = -math.inf  # plan clock s before which the observer only watches
         self.predicted_position = np.full(3, np.nan)  # ENU m, telemetry: p_H of the last call
         self.pred_tracker = CurveTracker(self.curve, window=max(self.lookahead, 1.0))
         self._pred_anchored = False
@@ -508,6 +512,18 @@ class PredictiveFollower(_CurveFollower):
         dt = t - t0
         if dt <= 1e-6:
             return 1.0 / self.rate_hz
+        if dt > self.OBSERVER_GAP:
+            # a gap (link loss): what the vehicle did meanwhile says nothing of its response to our
+            # commands, and read as a bias it would saturate the estimate (1.5 m/s against the
+            # drone's catch-up). Keep the bias and scores, forget the commands in the pipeline (the
+            # vehicle was holding), and adapt again once a dead time of new commands is in effect.
+            self._sent_t.clear()
+            self._sent_u.clear()
+            theta_max = max(float(np.max(m["theta"])) for m in self._state)
+            self._observe_from = t + theta_max + 1.0 / self.rate_hz
+            return 1.0 / self.rate_hz
+        if t < self._observe_from:
+            return min(dt, 0.5)
         lam = math.exp(-dt / self.score_tc)
         for m in self._state:
             a = 1.0 - np.exp(-dt / m["obs_tau"])
