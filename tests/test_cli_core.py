@@ -19,6 +19,21 @@ from utm4d.plans import Traffic, load_plans
 ROOT = Path(__file__).resolve().parents[1]
 CROSSING = ROOT / "flightplans" / "scenario_crossing.yaml"
 
+
+def write_crossing(tmp_path, max_speed, east, north):
+    """A scenario file (delta 50 m, tau 5 s): ``east`` (priority 1) and ``north`` (priority 0),
+    each given as its [[x, y, z, t], ...] waypoints."""
+    doc = {
+        "params": {"delta": 50.0, "tau": 5.0},
+        "plans": [
+            {"id": "east", "priority": 1, "max_speed": max_speed, "waypoints": east},
+            {"id": "north", "priority": 0, "max_speed": max_speed, "waypoints": north},
+        ],
+    }
+    f = tmp_path / "s.yaml"
+    f.write_text(yaml.safe_dump(doc))
+    return f
+
 GOOD = """id: {id}
 priority: 0
 max_speed: 20.0
@@ -249,15 +264,7 @@ def test_console_script_subprocess(tmp_path):
 
 
 def test_resolve_continuous_mode_clears_losses_between_samples(tmp_path, capsys):
-    doc = {
-        "params": {"delta": 50.0, "tau": 5.0},
-        "plans": [
-            {"id": "east", "priority": 1, "max_speed": 40.0, "waypoints": [[-450, 0, 50, 2.5], [450, 0, 50, 47.5]]},
-            {"id": "north", "priority": 0, "max_speed": 40.0, "waypoints": [[0, -450, 50, 2.5], [0, 450, 50, 47.5]]},
-        ],
-    }
-    f = tmp_path / "s.yaml"
-    f.write_text(yaml.safe_dump(doc))
+    f = write_crossing(tmp_path, 40.0, [[-450, 0, 50, 2.5], [450, 0, 50, 47.5]], [[0, -450, 50, 2.5], [0, 450, 50, 47.5]])
     rc, out, _ = run(["detect", f, "--mode", "continuous", "--json"], capsys)
     assert rc == 0 and len(json.loads(out)["conflicts"]) == 1
     rc, out, _ = run(["resolve", f, "-o", tmp_path / "wp", "--json"], capsys)
@@ -273,15 +280,7 @@ def test_resolve_altitude_band(tmp_path, capsys):
     """Vertical resolution of a crossing 10 m under a higher-priority drone, 20 m up: by default
     (floor at ENU z 0) over it, with ``--min-altitude none`` the paper's rule goes underground, and
     a band that fits neither side turns the move horizontal. A reversed band: exit 2, nothing written."""
-    doc = {
-        "params": {"delta": 50.0, "tau": 5.0},
-        "plans": [
-            {"id": "east", "priority": 1, "max_speed": 20.0, "waypoints": [[-250, 0, 30, 0], [250, 0, 30, 50]]},
-            {"id": "north", "priority": 0, "max_speed": 20.0, "waypoints": [[0, -250, 20, 0], [0, 250, 20, 50]]},
-        ],
-    }
-    f = tmp_path / "s.yaml"
-    f.write_text(yaml.safe_dump(doc))
+    f = write_crossing(tmp_path, 20.0, [[-250, 0, 30, 0], [250, 0, 30, 50]], [[0, -250, 20, 0], [0, 250, 20, 50]])
 
     def lowest_highest(out_dir):
         wp = load_plans([out_dir / "north.yaml"]).plans[0].waypoints
