@@ -102,6 +102,15 @@ def _add_altitude_options(p: argparse.ArgumentParser) -> None:
                    help="revisions keep waypoints at or below this ENU z, m (default none)")
 
 
+def _band(lo: float | None, hi: float | None) -> str:
+    """The altitude band in words, for log lines."""
+    if lo is None and hi is None:
+        return "unbounded"
+    if hi is None:
+        return f">= {lo:g} m"
+    return f"<= {hi:g} m" if lo is None else f"{lo:g}-{hi:g} m"
+
+
 def altitude_limits(args: argparse.Namespace) -> tuple[float | None, float | None]:
     lo, hi = args.min_altitude, args.max_altitude
     if lo is not None and hi is not None and not lo < hi:
@@ -408,7 +417,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
             print(f"utm4d hub on {server.url} (read API /traffic /conflicts /plans/ID, docs {server.url}/docs, "
                   f"drone link {server.url.replace('http', 'ws', 1)}/ws/drone); journal {args.db}; "
                   f"delta {delta:g} m + margin {args.margin:g} m, tau {tau:g} s, horizon {args.horizon:g} s, "
-                  f"freeze {config.freeze_s:g} s" + ("; read API needs the read token" if read_token else ""),
+                  f"freeze {config.freeze_s:g} s; {config.mode} mode, {config.direction} pushes, "
+                  f"altitude {_band(config.min_altitude, config.max_altitude)}"
+                  + ("; read API needs the read token" if read_token else ""),
                   file=sys.stderr, flush=True)
 
         await server.serve_forever(started)
