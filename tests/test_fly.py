@@ -101,9 +101,9 @@ def test_bad_start_at_is_a_usage_error():
 # ------------------------------------------------------------------------------------ slow
 
 
-async def _fly_with_mock(plan: Plan, **kw):
+async def _fly_with_mock(plan: Plan, params=None, **kw):
     port = free_udp_port()
-    cfg = fleet_configs([plan], base_port=port, armable_after_s=0.0, seed=3)[0]
+    cfg = fleet_configs([plan], base_port=port, armable_after_s=0.0, seed=3, params=params)[0]
     vehicle = MockVehicle(cfg)
     await vehicle.start()
     try:
@@ -141,6 +141,24 @@ async def test_a_plan_over_before_the_first_waypoint_is_reached_is_an_error_not_
     start = datetime.now(timezone.utc) - timedelta(seconds=4.0)
     with pytest.raises(VehicleError, match=r"plan short ended [0-9.]+ s before the drone reached its first waypoint"):
         await _fly_with_mock(plan, follower="carrot", start_at=start)
+
+
+@pytest.mark.slow
+async def test_a_hold_wandering_to_its_bound_still_counts_as_at_the_first_waypoint():
+    """PX4 wanders +-0.5-1 m while holding: a vehicle whose hold wander sits at the model's bound
+    (1 m per axis, up to 1.7 m off) must still start its plan (a 0.5 m gate timed out once on CI)."""
+    from dataclasses import replace
+
+    from utm4d.flight import ARRIVE_RADIUS_M
+    from utm4d.vehicle_model import PX4Params
+
+    base = PX4Params()
+    assert ARRIVE_RADIUS_M >= float(np.sqrt(3.0)) * base.HOLD_DRIFT_MAX
+    # a random walk that reaches the 1 m bound within ~1 s of the hold and stays there
+    wander = replace(base, HOLD_DRIFT_XY=20.0, HOLD_DRIFT_Z=20.0, HOLD_DRIFT_TC=1000.0)
+    result, _ = await _fly_with_mock(short_plan(), params=wander, follower="carrot")
+    assert result.status == "completed", result.events
+    assert any(e.startswith("following plan") for e in result.events), result.events
 
 
 @pytest.mark.slow

@@ -40,7 +40,10 @@ log = logging.getLogger("utm4d.fly")
 
 FOLLOWER_RATE_HZ = 20.0
 TELEMETRY_STALE_S = 1.0  # s without position telemetry = link lost
-ARRIVE_RADIUS_M = 0.5  # m, "at the first waypoint" before the plan may start
+# m, "at the first waypoint" before the plan may start. PX4 holding a position wanders +-0.5-1 m
+# (the mock: vehicle_model HOLD_DRIFT_MAX 1 m per axis), so a tighter radius can stay unmet for
+# tens of seconds; the follower starts from wherever the drone is within it.
+ARRIVE_RADIUS_M = 2.0
 MIN_TAKEOFF_ALT_M = 2.0  # m above home
 RECOVERY_WINDOW_S = 3.0  # s after a link loss in which a non-offboard mode is the vehicle's failsafe
 
