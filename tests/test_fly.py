@@ -135,12 +135,16 @@ async def test_single_plan_over_the_link_matches_offline_track(follower):
 
 @pytest.mark.slow
 async def test_a_plan_over_before_the_first_waypoint_is_reached_is_an_error_not_completed():
-    """The 6 s plan began 4 s ago: arming and take-off (> 5 s) outlast its last 2 s, so the flight
-    must say so (and land), not report an empty flight as completed."""
-    plan = short_plan()
-    start = datetime.now(timezone.utc) - timedelta(seconds=4.0)
+    """The 6 s plan starts now; a slow take-off (0.4 m/s to 4 m: > 10 s) outlasts it, so the
+    flight must say so (and land), not report an empty flight as completed."""
+    from dataclasses import replace
+
+    from utm4d.vehicle_model import PX4Params
+
+    slow = replace(PX4Params(), MPC_TKO_SPEED=0.4)
+    start = datetime.now(timezone.utc)
     with pytest.raises(VehicleError, match=r"plan short ended [0-9.]+ s before the drone reached its first waypoint"):
-        await _fly_with_mock(plan, follower="carrot", start_at=start)
+        await _fly_with_mock(short_plan(), params=slow, follower="carrot", start_at=start)
 
 
 @pytest.mark.slow
