@@ -14,6 +14,10 @@ half-width doubles until the plan is feasible (paper 3.1.2, last paragraph). A p
 made feasible keeps its previous positions; the waypoint is then treated as immovable, so an
 equal-priority partner takes the whole manoeuvre, and whatever stays in conflict is reported.
 
+Altitude band (beyond the paper, ``altitude_limits``): no moved waypoint leaves [lowest, highest]
+ENU z; a vertical push that would passes the partner on its other side, else the pair moves
+horizontally (:func:`separation_displacements`), and tapered moves are clipped to the band.
+
 After the first round only the 4D neighbourhood of the waypoints that moved is checked again
 (:func:`redetect`, exact): late rounds that fix a handful of conflicts cost milliseconds.
 
