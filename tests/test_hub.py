@@ -439,6 +439,30 @@ async def test_conflict_revises_only_the_lower_priority_drone(hub, tmp_path):
     assert j.errors == 0
 
 
+@pytest.mark.parametrize("gap, level", [(4.25, "INFO"), (3.0, "WARNING")])
+async def test_unresolvable_conflict_warns_only_below_delta(hub, caplog, gap, level):
+    """Parallel plans ``gap`` m apart from now on: the part due within the freeze window cannot be
+    moved, so the conflict stays unresolved. Predicted at or beyond delta (4 m) it only eats into
+    the margin (delta + 0.5 m) and is logged at INFO; below delta it is a WARNING."""
+    import logging
+
+    h, srv = hub
+    caplog.set_level(logging.INFO, logger="utm4d.hub")
+    hi = straight("hi", 1, (0, 0, 10), (24, 0, 10))
+    lo = straight("lo", 0, (0, gap, 10), (24, gap, 10))
+    ws_hi, r1 = await raw_register(srv.url, "hi", TOKENS["hi"], hi)
+    ws_lo, r2 = await raw_register(srv.url, "lo", TOKENS["lo"], lo)
+    try:
+        assert isinstance(r1, m.Accepted) and isinstance(r2, m.Accepted)
+        await until(lambda: any("not fully resolved" in r.getMessage() for r in caplog.records), 5.0)
+    finally:
+        await ws_hi.close()
+        await ws_lo.close()
+    rec = next(r for r in caplog.records if "not fully resolved" in r.getMessage())
+    assert rec.levelname == level, rec.getMessage()
+    assert ("within the margin only" in rec.getMessage()) == (level == "INFO")
+
+
 # ---------------------------------------------------------------------------------------------
 # the client on its own: stale revisions, reconnection with back-off
 

@@ -986,8 +986,12 @@ class Hub:
             if rec is not None:
                 if not rec.warned:
                     rec.warned = True
-                    log.warning("conflict %d: %s and %s not fully resolved this cycle (%.2f m at t+%.1f s)",
-                                rec.id, rec.a, rec.b, rec.distance, rec.time - now_unix)
+                    # predicted at or beyond delta: only the tracking margin is eaten into (typically
+                    # a re-estimated pair just under delta + margin inside the freeze window)
+                    level = logging.INFO if rec.distance >= self.config.safety_distance else logging.WARNING
+                    log.log(level, "conflict %d: %s and %s not fully resolved this cycle (%.2f m at t+%.1f s%s)",
+                            rec.id, rec.a, rec.b, rec.distance, rec.time - now_unix,
+                            ", within the margin only" if level == logging.INFO else "")
                 rec.status = "unresolved"
         # revisions to the drones that had to move
         for k, wp_hub in res.revised.items():
