@@ -9,7 +9,7 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from utm4d.plans import PlanError, Traffic, load_plans, position_at, resample, write_plans
+from utm4d.plans import MIN_LAST_STEP, PlanError, Traffic, load_plans, position_at, resample, write_plans
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -114,6 +114,15 @@ def test_resample_keeps_phase_and_final_waypoint():
     np.testing.assert_allclose(r[1, :3], [10, 20 * 2.5 / 9, 0])
 
 
+def test_resample_merges_a_sliver_of_a_final_step():
+    # 30.0048 s at tau 5: not a 4.8 ms last step (it made a two-plan crossing unresolvable)
+    wp = np.array([[0, 0, 20, 0.0], [0, 300, 20, 30.0048]])
+    r = resample(wp, 5.0)
+    np.testing.assert_allclose(r[:, 3], [0, 5, 10, 15, 20, 25, 30.0048])
+    np.testing.assert_allclose(r[:, :3], position_at(wp, r[:, 3]))
+    assert resample(np.array([[0, 0, 0, 0.0], [1, 0, 0, 1.0]]), 5.0).shape[0] == 2  # short plans keep both ends
+
+
 def test_resample_identity_when_already_spaced():
     wp = np.array([[0, 0, 0, 2.0], [1, 0, 0, 7.0], [2, 0, 0, 12.0]])
     np.testing.assert_array_equal(resample(wp, 5.0), wp)
@@ -132,8 +141,12 @@ def test_resample_lies_on_the_plan(gaps, t0, tau):
     r = resample(wp, tau)
     assert r[0, 3] == pytest.approx(t[0]) and r[-1, 3] == pytest.approx(t[-1])
     steps = np.diff(r[:, 3])
-    assert np.all(steps > 0) and np.all(steps <= tau + 1e-9)
+    assert np.all(steps > 0)
     np.testing.assert_allclose(steps[:-1], tau, rtol=1e-9, atol=1e-9)
+    if steps.size > 1:  # the final remainder: never a sliver, at most tau + MIN_LAST_STEP tau
+        assert MIN_LAST_STEP * tau - 1e-9 <= steps[-1] < (1 + MIN_LAST_STEP) * tau + 1e-9
+    else:
+        assert steps[-1] <= (1 + MIN_LAST_STEP) * tau + 1e-9
     np.testing.assert_allclose(r[:, :3], position_at(wp, r[:, 3]), atol=1e-9)
 
 

@@ -306,17 +306,24 @@ def load_plans(paths: Sequence[str | os.PathLike]) -> Scenario:
 # Resampling
 
 
+MIN_LAST_STEP = 0.25  # fraction of tau: a shorter final remainder merges into the step before
+
+
 def resample(waypoints: np.ndarray, tau: float) -> np.ndarray:
     """Resample a plan to equal spacing ``tau`` seconds by linear interpolation.
 
-    Keeps the plan's own phase: samples at t0, t0 + tau, ... and always keeps the final waypoint
-    (so the last step may be shorter than tau). A plan already spaced by tau is returned unchanged.
+    Keeps the plan's own phase: samples at t0, t0 + tau, ... and always keeps the final waypoint,
+    so the last step differs: it lies in [MIN_LAST_STEP, 1 + MIN_LAST_STEP) x tau. (A remainder of
+    milliseconds would leave two samples so close in time that no resolution could move one
+    without the other beyond max_speed; the hub splices revisions with the same 0.25 tau gap.)
+    A plan already spaced by tau is returned unchanged.
     """
     t = waypoints[:, 3]
     t0, t1 = float(t[0]), float(t[-1])
     n = int(math.floor((t1 - t0) / tau + 1e-9))
     grid = t0 + tau * np.arange(n + 1)
-    if t1 - grid[-1] > 1e-9 * max(1.0, abs(t1)):
+    remainder = t1 - grid[-1]
+    if remainder > 1e-9 * max(1.0, abs(t1)) and (n == 0 or remainder >= MIN_LAST_STEP * tau):
         grid = np.append(grid, t1)
     else:
         grid[-1] = t1
