@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import asyncio
-import signal
 import subprocess
 import time
 
 import numpy as np
 
 from utm4d.hub_client import HubClient
+from utm4d.loadtest import interrupt
 from utm4d.plans import Plan, plan_from_dict, position_at
 
 
@@ -41,13 +41,7 @@ class SimDrone:
 def stop_processes(procs: list[subprocess.Popen]) -> None:
     """SIGINT every process still running, then kill what does not exit within 20 s."""
     for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGINT)
-            try:
-                p.wait(20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        interrupt(p)
 
 
 def crossing_pair() -> tuple[Plan, Plan]:

@@ -78,9 +78,6 @@ def _add_monitoring_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
 
 
-DEFAULT_MIN_ALTITUDE = 0.0  # m, ENU z: revisions never send a drone below the plans' origin altitude
-
-
 def _altitude(text: str) -> float | None:
     """``--min-altitude`` / ``--max-altitude`` value: metres of ENU z, or ``none`` for no bound."""
     if text.strip().lower() == "none":
@@ -95,6 +92,8 @@ def _altitude(text: str) -> float | None:
 
 
 def _add_altitude_options(p: argparse.ArgumentParser) -> None:
+    from .deconfliction import DEFAULT_MIN_ALTITUDE
+
     p.add_argument("--min-altitude", type=_altitude, default=DEFAULT_MIN_ALTITUDE, metavar="M|none",
                    help="revisions keep waypoints at or above this ENU z, m (default 0: the plans' origin "
                         "altitude; a waypoint already below is never moved further down)")

@@ -42,6 +42,7 @@ Detector = Callable[[np.ndarray, np.ndarray, float, float], np.ndarray]
 """``detector(points (N,4), owner (N,), safety_distance m, tau s) -> (K,2) int64 pairs i<j``."""
 
 DIRECTIONS = ("joint", "horizontal", "vertical")
+DEFAULT_MIN_ALTITUDE = 0.0  # m, ENU z floor of the hub and the CLI: never below the plans' origin
 SQUEEZE_RATIO = 0.5  # combined push below this fraction of the largest single push: squeezed
 SEPARATION_EPSILON = 1e-3  # m beyond the separation distance, so the strict test passes after file rounding
 

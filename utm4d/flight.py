@@ -168,9 +168,10 @@ class _Flight:
         if start_loop is None:
             start_loop = loop.time() - t0  # no start given: the plan starts now
         wait = start_loop + t0 - loop.time()
-        if start_loop + t_end < loop.time():  # take-off outlasted the whole schedule
-            raise VehicleError(f"{link.name}: plan {self.plan.id} ended {-(start_loop + t_end - loop.time()):.1f} s "
-                               f"before the drone reached its first waypoint: not flown (start it later)")
+        over_for = loop.time() - (start_loop + t_end)  # s since the schedule ended
+        if over_for > 0:  # take-off outlasted the whole schedule
+            raise VehicleError(f"{link.name}: plan {self.plan.id} ended {over_for:.1f} s before the drone "
+                               f"reached its first waypoint: not flown (start it later)")
         if wait > 0:
             self.event(f"at the first waypoint; plan {self.plan.id} starts in {wait:.1f} s")
             await asyncio.sleep(wait)

@@ -523,7 +523,7 @@ class PredictiveFollower(_CurveFollower):
             self._observe_from = t + theta_max + 1.0 / self.rate_hz
             return 1.0 / self.rate_hz
         if t < self._observe_from:
-            return min(dt, 0.5)
+            return dt
         lam = math.exp(-dt / self.score_tc)
         for m in self._state:
             a = 1.0 - np.exp(-dt / m["obs_tau"])
@@ -540,7 +540,7 @@ class PredictiveFollower(_CurveFollower):
             best = min(range(len(self._state)), key=lambda i: self._state[i]["score"])
             if best != self.active and self._state[best]["score"] < self.switch_ratio * self._state[self.active]["score"]:
                 self.active = best
-        return min(dt, 0.5)
+        return dt  # <= OBSERVER_GAP
 
     def command(self, t: float, position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
         p = np.asarray(position, dtype=float)

@@ -42,7 +42,8 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from . import messages as m
 from .journal import Journal
-from .plans import ID_PATTERN, Origin, Plan, PlanError, Traffic, position_at, validate_waypoints
+from .deconfliction import DEFAULT_MIN_ALTITUDE
+from .plans import ID_PATTERN, MIN_LAST_STEP, Origin, Plan, PlanError, Traffic, position_at, validate_waypoints
 
 log = logging.getLogger("utm4d.hub")
 
@@ -72,7 +73,7 @@ class HubConfig:
     margin: float = DEFAULT_MARGIN  # m
     direction: str = "joint"
     # ENU z band (m) revisions keep moved waypoints in; None: unbounded on that side
-    min_altitude: float | None = 0.0
+    min_altitude: float | None = DEFAULT_MIN_ALTITUDE
     max_altitude: float | None = None
     # "continuous": detect and resolve on the exact closest approach of the interpolated plans
     # (what is flown between waypoints); "waypoint": the paper's waypoint rule only.
@@ -458,7 +459,7 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) ->
             shifted[:, 3] += d.schedule_offset
             rev[:, :3] = position_at(shifted, rev[:, 3]) + (res.points[sl, :3] - est[k][:, :3])
             rev[:, 3] -= d.schedule_offset  # back to the plan's own schedule
-            result.revised[k] = splice_revision(d.waypoints, rev, moved[sl], min_gap=0.25 * cfg.tau)
+            result.revised[k] = splice_revision(d.waypoints, rev, moved[sl], min_gap=MIN_LAST_STEP * cfg.tau)
             result.moved_pairs[k] = {e.b if e.a == k else e.a for e in events if k in (e.a, e.b)}
     final = res.points if events else traffic.points
     result.continuous = _continuous_losses(final, traffic, cfg.safety_distance, cfg.tau, active)

@@ -69,6 +69,15 @@ CREATE TABLE IF NOT EXISTS events (
 _STOP = object()
 
 
+
+def _decode(rows: list[dict[str, Any]], *columns: str) -> list[dict[str, Any]]:
+    """Decode the JSON text ``columns`` of query rows in place (NULL stays None)."""
+    for r in rows:
+        for k in columns:
+            if r[k] is not None:
+                r[k] = json.loads(r[k])
+    return rows
+
 class Journal:
     """Append-only hub journal on one SQLite file. Use ``await j.open()`` / ``await j.close()``."""
 
@@ -294,29 +303,16 @@ class Journal:
     def plans(self, drone_id: str | None = None) -> list[dict[str, Any]]:
         """Journalled plans (oldest first), JSON columns decoded."""
         sql = "SELECT * FROM plans" + (" WHERE drone_id = ?" if drone_id else "") + " ORDER BY recorded, revision"
-        rows = self.query(sql, (drone_id,) if drone_id else ())
-        for r in rows:
-            for k in ("origin", "waypoints", "reason"):
-                if r[k] is not None:
-                    r[k] = json.loads(r[k])
-        return rows
+        return _decode(self.query(sql, (drone_id,) if drone_id else ()), "origin", "waypoints", "reason")
 
     def conflicts(self) -> list[dict[str, Any]]:
-        rows = self.query("SELECT * FROM conflicts ORDER BY id")
-        for r in rows:
-            if r["resolution"] is not None:
-                r["resolution"] = json.loads(r["resolution"])
-        return rows
+        return _decode(self.query("SELECT * FROM conflicts ORDER BY id"), "resolution")
 
     def telemetry(self, drone_id: str) -> list[dict[str, Any]]:
         return self.query("SELECT * FROM telemetry WHERE drone_id = ? ORDER BY time", (drone_id,))
 
     def events(self) -> list[dict[str, Any]]:
-        rows = self.query("SELECT * FROM events ORDER BY time, rowid")
-        for r in rows:
-            if r["detail"] is not None:
-                r["detail"] = json.loads(r["detail"])
-        return rows
+        return _decode(self.query("SELECT * FROM events ORDER BY time, rowid"), "detail")
 
     def restore(self) -> dict[str, Any]:
         """What a restarted hub needs (blocking; the hub calls it at start through a thread).

@@ -40,6 +40,18 @@ from .hub_client import drone_link_url
 from .plans import position_at
 
 
+def interrupt(proc: subprocess.Popen, timeout: float = 20.0) -> None:
+    """SIGINT a child process (the CLI's clean shutdown) and wait; kill it after ``timeout`` s."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+
+
 def make_plans(n: int, duration: float, tau: float, seed: int = 0, side: float = 1000.0) -> list[dict[str, Any]]:
     """``n`` plan bodies (link form): straight 5 m/s legs sampled every tau, random start and heading."""
     rng = np.random.default_rng(seed)
@@ -177,12 +189,7 @@ async def run_load(
                 await asyncio.sleep(1.0)  # let the last frames land
                 stats = (await http.get("/stats")).json()
         finally:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
+            interrupt(proc)
             log.close()
         failures = [f"{ln.id}: {type(r).__name__}: {r}" for ln, r in zip(links, results) if isinstance(r, BaseException)]
         per = stats["telemetry_per_drone"]

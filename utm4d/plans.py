@@ -306,7 +306,7 @@ def load_plans(paths: Sequence[str | os.PathLike]) -> Scenario:
 # Resampling
 
 
-MIN_LAST_STEP = 0.25  # fraction of tau: a shorter final remainder merges into the step before
+MIN_LAST_STEP = 0.25  # fraction of tau: the shortest step a resampled or spliced plan keeps
 
 
 def resample(waypoints: np.ndarray, tau: float) -> np.ndarray:
@@ -315,7 +315,7 @@ def resample(waypoints: np.ndarray, tau: float) -> np.ndarray:
     Keeps the plan's own phase: samples at t0, t0 + tau, ... and always keeps the final waypoint,
     so the last step differs: it lies in [MIN_LAST_STEP, 1 + MIN_LAST_STEP) x tau. (A remainder of
     milliseconds would leave two samples so close in time that no resolution could move one
-    without the other beyond max_speed; the hub splices revisions with the same 0.25 tau gap.)
+    without the other beyond max_speed; the hub splices revisions with the same gap.)
     A plan already spaced by tau is returned unchanged.
     """
     t = waypoints[:, 3]
