@@ -92,17 +92,20 @@ def test_geometric_properties(traffic, direction):
         assert not res.moved.any() and res.iterations == 0
 
 
-@SETTINGS
-@given(scenarios(n_min=2, n_max=2, priorities=(0, 1)))
-def test_two_plans_always_resolved(traffic):
-    """Cruise <= max_speed / 2 (paper 3.1.2): two plans can always be separated, speeds kept."""
+def test_the_papers_rule_cannot_swap_two_plans_over_and_says_so():
+    """Paper 3.1.2 says two plans cruising <= max_speed / 2 can always be separated. Not by its
+    rule: two near-coincident plans that swap sides along y (u0 from y 4 to 0, u1 from 0 to 1)
+    are pushed apart along their joining line, +y at the start and -y at the end, so they must
+    cross each other in between; the pushes oscillate. The rule reports it (the default chain
+    resolves it: tests/test_resolution.py)."""
+    u0 = np.array([[0, 4, 20, 0], [0, 3, 20, 5], [0, 2, 20, 10], [0, 1, 20, 15], [0, 0, 20, 20]], float)
+    u1 = np.array([[0, 0, 20, 1], [0, 0.25, 20, 6], [0, 0.5, 20, 11], [0, 0.75, 20, 16], [0, 1, 20, 21]], float)
+    traffic = traffic_of([u0, u1])
     res = dc.resolve_geometric(traffic, DELTA, TAU, detector=detect_exhaustive)
-    assert res.remaining.shape[0] == 0, res.unresolved
-    assert detect_exhaustive(res.points, traffic.owner, DELTA, TAU).shape[0] == 0
-    assert_feasible(traffic, res.points)
-    if traffic.priority[0] != traffic.priority[1]:
-        high = int(np.argmax(traffic.priority))
-        np.testing.assert_array_equal(traffic.plan_points(high), res.revised(traffic).plan_points(high))
+    left = detect_exhaustive(res.points, traffic.owner, DELTA, TAU)
+    assert left.shape[0] > 0
+    np.testing.assert_array_equal(res.remaining, left)
+    assert res.unresolved and res.unresolved[0].reason == "still in conflict after 100 iterations"
 
 
 @settings(max_examples=30, deadline=None)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from utm4d import deconfliction as dc
@@ -117,6 +117,21 @@ def test_loss_monitor_probe_sees_what_a_detection_would():
 def test_random_plans_are_always_resolved(traffic):
     res = dc.resolve_continuous(traffic, DELTA, TAU, altitude_limits=(0.0, None))
     check_resolution(traffic, res, band=(0.0, None))
+
+
+SWAP = [np.array([[0, 4, 20, 0], [0, 3, 20, 5], [0, 2, 20, 10], [0, 1, 20, 15], [0, 0, 20, 20]], float),
+        np.array([[0, 0, 20, 1], [0, 0.25, 20, 6], [0, 0.5, 20, 11], [0, 0.75, 20, 16], [0, 1, 20, 21]], float)]
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(scenarios(2, 2, priorities=(0, 1)))
+@example(traffic_of(SWAP))  # the paper's rule cannot swap these over (tests/test_deconfliction.py)
+@example(traffic_of(SWAP, [0, 1]))
+def test_two_plans_are_always_resolved(traffic):
+    """Paper 3.1.2's claim (two plans at <= max_speed / 2 can always be separated), on the flown
+    paths, holds for the default chain."""
+    res = dc.resolve_continuous(traffic, DELTA, TAU)
+    check_resolution(traffic, res)
 
 
 def test_a_resolver_that_does_nothing_fails_the_check():

@@ -188,15 +188,17 @@ def splice_revision(
     kd = np.where(np.asarray(moved[lo : min(hi, m - 1) + 1], dtype=bool)[:, None],
                   np.asarray(displacement[lo : min(hi, m - 1) + 1], dtype=float), 0.0)
     t_plan_end = float(plan[-1, 3])
+    # a sample within _SAME_TIME of a plan knot is that knot (its exact time: a sample 2e-16 s
+    # before the plan's end must not leave the end knot outside D's support)
+    near = np.clip(np.searchsorted(plan[:, 3], kt), 1, plan.shape[0] - 1)
+    below, above = plan[near - 1, 3], plan[near, 3]
+    kt = np.where(np.abs(kt - below) <= _SAME_TIME, below, np.where(np.abs(kt - above) <= _SAME_TIME, above, kt))
     if moved[0]:  # nothing before it to ramp from: D starts as it is (not reached by the hub)
         kt, kd = np.r_[kt[0] - _SAME_TIME, kt], np.vstack([np.zeros(3), kd])
     if hi >= m and kt[-1] < t_plan_end - _SAME_TIME:
         kt, kd = np.r_[kt, min(kt[-1] + rejoin, t_plan_end)], np.vstack([kd, np.zeros(3)])
     extra = kt[(kt >= plan[0, 3]) & (kt <= t_plan_end)]
-    # a sample within _SAME_TIME of a plan knot is that knot: the knot keeps its exact time
-    k = np.clip(np.searchsorted(plan[:, 3], extra), 1, plan.shape[0] - 1)
-    at_knot = np.minimum(np.abs(extra - plan[k - 1, 3]), np.abs(extra - plan[k, 3])) <= _SAME_TIME
-    t_all = np.union1d(plan[:, 3], extra[~at_knot])
+    t_all = np.union1d(plan[:, 3], extra)
     keep = np.r_[True, np.diff(t_all) > _SAME_TIME]
     t_all = t_all[keep]
     base = position_at(plan, t_all)
