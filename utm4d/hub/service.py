@@ -470,32 +470,34 @@ class Hub:
                     conforming = dist <= cfg.conformance_distance_m and abs(offset) <= cfg.conformance_offset_s
                 else:
                     conforming, d.deviation = True, None
-            self._zone_alert(d, s, now, lost)
             if conforming != d.conforming:
                 d.conforming = conforming
                 dist = float(np.linalg.norm(d.deviation)) if d.deviation is not None else 0.0
                 self._event("conforming" if conforming else "non_conforming", d, distance=dist,
                             schedule_offset=float(offset), max_distance=cfg.conformance_distance_m,
                             max_offset=cfg.conformance_offset_s)
+        self._zone_alerts(now)
 
-    def _zone_alert(self, d: Drone, s: Any, now: float, lost: bool) -> None:
+    def _zone_alerts(self, now: float) -> None:
         """Conformance to the zones: a drone reported inside an active prohibited zone (as
-        published) raises an ``entered_prohibited_zone`` event (and a warning), once per entry."""
+        published) raises an ``entered_prohibited_zone`` event (and a warning), once per entry;
+        ``left_prohibited_zone`` once out. One vectorised check for the whole fleet."""
         index = self.zones.index(self.origin)
-        if index is None or s is None or lost or now - s.time > self.config.telemetry_stale:
-            inside: list[str] = []
-        else:
-            inside = self.zones.containing(index, s.position, s.time + self.t_ref)
-        was = self.in_zone.get(d.id, [])
-        if inside and inside != was:
-            log.warning("drone %s: inside prohibited zone %s", d.id, ", ".join(inside))
-            self._event("entered_prohibited_zone", d, zones=inside, position=[float(v) for v in s.position])
-        elif was and not inside:
-            self._event("left_prohibited_zone", d, zones=was)
-        if inside:
-            self.in_zone[d.id] = inside
-        else:
-            self.in_zone.pop(d.id, None)
+        fresh = [d for d in self.drones.values() if index is not None and d.sample is not None and not d.lost
+                 and now - d.sample.time <= self.config.telemetry_stale]
+        inside = self.zones.containing_all(index, [d.sample.position for d in fresh],
+                                           [d.sample.time + self.t_ref for d in fresh]) if fresh else []
+        now_in = {d.id: z for d, z in zip(fresh, inside) if z}
+        for drone_id in sorted(set(now_in) | set(self.in_zone)):
+            d = self.drones.get(drone_id)
+            zones, was = now_in.get(drone_id, []), self.in_zone.get(drone_id, [])
+            if d is not None and zones and zones != was:
+                log.warning("drone %s: inside prohibited zone %s", d.id, ", ".join(zones))
+                self._event("entered_prohibited_zone", d, zones=zones,
+                            position=[float(v) for v in d.sample.position])
+            elif d is not None and was and not zones:
+                self._event("left_prohibited_zone", d, zones=was)
+        self.in_zone = now_in
 
     def _forget_departed(self, now_unix: float) -> None:
         """Drop drones whose plan is over and whose link is gone since ``retention`` s (they left:

@@ -80,13 +80,25 @@ class HubZones:
             self._cache = (key, ZoneIndex.from_zones(self.zones, origin))
         return self._cache[1]
 
+    def containing_all(self, index: ZoneIndex, positions: Sequence[np.ndarray], times_unix: Sequence[float]
+                       ) -> list[list[str]]:
+        """Per position (hub frame, m) at its UNIX time: the ids of the active prohibited zones it
+        is inside (each point a 1 ms hover, in one detection)."""
+        n = len(positions)
+        p = np.asarray(positions, dtype=float).reshape(n, 3)
+        pts = np.zeros((2 * n, 4))
+        pts[:, :3] = np.repeat(p, 2, axis=0)
+        pts[1::2, 3] = 1e-3
+        hits = zone_pieces(pts, np.repeat(np.arange(n), 2), np.arange(n + 1) * 2, np.asarray(times_unix, dtype=float),
+                           index, zones=index.restriction == PROHIBITED)
+        out: list[set[str]] = [set() for _ in range(n)]
+        for k, z in zip(hits.plan.tolist(), hits.zone.tolist()):
+            out[k].add(index.zones[z].id)
+        return [sorted(s) for s in out]
+
     def containing(self, index: ZoneIndex, position: np.ndarray, t_unix: float) -> list[str]:
         """Ids of the active prohibited zones ``position`` (hub frame, m) is inside at ``t_unix``."""
-        p = np.asarray(position, dtype=float)
-        pts = np.array([[p[0], p[1], p[2], 0.0], [p[0], p[1], p[2], 1e-3]])
-        hits = zone_pieces(pts, np.zeros(2, dtype=np.int64), np.array([0, 2]), np.array([t_unix]), index,
-                           zones=index.restriction == PROHIBITED)
-        return sorted({index.zones[z].id for z in hits.zone.tolist()})
+        return self.containing_all(index, [position], [t_unix])[0]
 
     def view(self, origin: Any, now_unix: float | None = None) -> dict[str, Any]:
         """The zones for the live page: per volume its outline in the hub frame (m), floor and
