@@ -96,10 +96,6 @@ class HubZones:
             out[k].add(index.zones[z].id)
         return [sorted(s) for s in out]
 
-    def containing(self, index: ZoneIndex, position: np.ndarray, t_unix: float) -> list[str]:
-        """Ids of the active prohibited zones ``position`` (hub frame, m) is inside at ``t_unix``."""
-        return self.containing_all(index, [position], [t_unix])[0]
-
     def view(self, origin: Any, now_unix: float | None = None) -> dict[str, Any]:
         """The zones for the live page: per volume its outline in the hub frame (m), floor and
         ceiling (ENU z, m; null when open), restriction and whether its zone applies now."""
