@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from utm4d.cli import main
@@ -206,6 +206,7 @@ def random_case(seed: int, n_zones: int, n_plans: int, width: float = 1500.0, de
 
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n_zones=st.integers(1, 7), n_plans=st.integers(1, 9))
+@example(seed=1453505, n_zones=5, n_plans=8)  # a failed climb over a zone left no speed for the route round it
 def test_resolved_plans_stay_out_of_random_zones(seed, n_zones, n_plans):
     zones, tr = random_case(seed, n_zones, n_plans)
     res, rv, left = resolve(tr, zones)

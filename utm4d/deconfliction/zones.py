@@ -226,19 +226,19 @@ class ZoneStage:
                 b.option = -1
                 continue
             if o < 2:
-                rows, xy, _ = routes[o]
-                routed.append((rows, xy))
+                rows, xyz, _ = routes[o]
+                routed.append((rows, xyz))
             else:
                 rows, vecs = req.moves(o, g)
                 rows_all.append(rows), vecs_all.append(vecs)
             self.stages["zone_vertical" if o >= 2 else "zone_horizontal"] += 1
         moved: list[np.ndarray] = []
         done = np.zeros(points.shape[0] + 1, dtype=bool)
-        for rows, xy in routed:  # each checked within max_speed by _route, against the waypoints as they were:
+        for rows, xyz in routed:  # each checked within max_speed by _route, against the waypoints as they were:
             window = np.arange(rows[0] - 1, rows[-1] + 2)  # so one route per stretch of a plan per round
             if done[window].any():
                 continue
-            points[rows, :2] = xy
+            points[rows, :3] = xyz
             done[window] = True
             moved.append(rows)
         if rows_all:
@@ -274,7 +274,9 @@ class ZoneStage:
         from the last waypoint before it to the first after it, on the left (``side`` 0) or the
         right (1) of the plan's way, its waypoints placed along that path in proportion to their
         times (arrival times kept). The window widens by a waypoint each side until the path fits
-        in max_speed. Returns (rows, (M, 2) new x, y, largest move m), or None."""
+        in max_speed. Returns (rows, (M, 3) new x, y, z, largest horizontal move m), or None. z is
+        kept, or, when only that fits in max_speed, the plan's own (an over/under tried before and
+        abandoned may have left a climb that eats the speed a route needs)."""
         tr = self.traffic
         lo_row, hi_row = int(tr.offsets[p]), int(tr.offsets[p + 1]) - 1
         zs = points[i0: i1 + 1, 2]
@@ -317,10 +319,13 @@ class ZoneStage:
                 if got is None:
                     return None
                 rows, xy = got
+                dt = np.diff(points[a: b + 1, 3])
                 new = points[a: b + 1, :3].copy()
                 new[1:-1, :2] = xy
-                speed = np.linalg.norm(np.diff(new, axis=0), axis=1) / np.diff(points[a: b + 1, 3])
-                if (speed <= limit).all():
+                if (np.linalg.norm(np.diff(new, axis=0), axis=1) / dt <= limit).all():
+                    break
+                new[1:-1, 2] = self.traffic.points[a + 1: b, 2]
+                if (np.linalg.norm(np.diff(new, axis=0), axis=1) / dt <= limit).all():
                     break
                 earlier, later = a > lo_row and not blocked[a], b < hi_row and not blocked[b]
                 if not (earlier or later) or a - i0 + i1 - b < -2 * MAX_WIDEN:
@@ -340,7 +345,7 @@ class ZoneStage:
                 return None  # no waypoint between the two ends: nothing to move
             if not shapely.intersects(base, line):  # (prepared; a touch counts: go round wider)
                 dev = float(np.linalg.norm(xy - points[rows, :2], axis=1).max(initial=0.0))
-                return rows, xy, dev
+                return rows, new[1:-1], dev
             extra = max(1.0, 2 * extra)
         return None
 
