@@ -3,7 +3,17 @@ how the tests marked ``px4`` went, so CI's output shows whether the real autopil
 
 from __future__ import annotations
 
+import os
+
+from hypothesis import settings
 from px4 import px4  # noqa: F401  (the fixture)
+
+# CI (``.ci/run`` sets UTM4D_HYPOTHESIS=ci): the property tests draw the same examples every run,
+# so a landing is judged on the code, not on the draw; everywhere else each run explores fresh
+# examples (and keeps the failing ones in .hypothesis/), which is how most of their finds came.
+settings.register_profile("ci", derandomize=True, database=None)
+if os.environ.get("UTM4D_HYPOTHESIS") == "ci":
+    settings.load_profile("ci")
 
 _PX4_OUTCOMES: dict[str, str] = {}
 
