@@ -210,6 +210,14 @@ class DroneSnapshot:
     schedule_offset: float
     anchor: np.ndarray | None  # (3,) m at `now`, or None
     movable: bool  # connected (can hear a revision)
+    # -- sharing the airspace with other monitors (utm4d.cluster); the defaults are the single hub
+    owned: bool = True  # this cycle may revise it (False: another monitor's drone, seen in the halo)
+    rank: int | None = None  # the priority the resolver ranks it at; None: priority (unheard: above all)
+
+    def effective_rank(self) -> int:
+        if self.rank is not None:
+            return int(self.rank)
+        return int(self.priority) if self.movable else _UNHEARD_PRIORITY
 
 
 @dataclass
@@ -309,7 +317,7 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) ->
         [drones[k].id for k in active],
         # A drone that cannot hear a revision (lost, or not connected) outranks every other: the
         # connected drones are the ones that can still be moved, whatever their own priority.
-        [drones[k].priority if drones[k].movable else _UNHEARD_PRIORITY for k in active],
+        [drones[k].effective_rank() for k in active],
         [drones[k].max_speed for k in active],
         [est[k] for k in active],
     )
@@ -329,6 +337,9 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) ->
         events = _pair_events(traffic, detect(traffic.points, traffic.owner, separation, cfg.tau))
         for e in events:
             e.a, e.b = active[e.a], active[e.b]
+    shared = not all(d.owned for d in drones)
+    if shared:  # only the pairs this cycle decides (the others are another monitor's)
+        events = [e for e in events if decides(drones[e.a], drones[e.b])]
     t_detect = time.perf_counter()
     result = CycleResult(now, traffic.points.shape[0], events, {}, {}, 0, 0, [], 0.0)
     t_resolve = t_detect
@@ -340,7 +351,7 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) ->
         sub = traffic if len(cluster) == traffic.n_plans else Traffic.from_arrays(
             [traffic.ids[p] for p in cluster], traffic.priority[cluster], traffic.max_speed[cluster],
             [traffic.plan_points(p) for p in cluster])
-        movable = np.array([drones[active[p]].movable for p in cluster])
+        movable = np.array([drones[active[p]].movable and drones[active[p]].owned for p in cluster])
         frozen = frozen_samples(sub, now, cfg.freeze_s, movable)
         res = _resolve(sub, cfg, frozen)
         t_resolve = time.perf_counter()
@@ -355,6 +366,7 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) ->
                 tuple(sorted((index[u.plan], index[u.other])))  # type: ignore[misc]
                 for u in res.unresolved
                 if u.other is not None and u.plan in index and u.other in index
+                and (not shared or decides(drones[index[u.plan]], drones[index[u.other]]))
             }
         )
         for q, p in enumerate(cluster):
@@ -371,11 +383,26 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) ->
             result.moved_pairs[k] = {e.b if e.a == k else e.a for e in events if k in (e.a, e.b)}
         result.resolved_drones = len(cluster)
     result.continuous = _continuous_losses(final, traffic, cfg.safety_distance, cfg.tau, active)
+    if shared:
+        result.continuous = [c for c in result.continuous if decides(drones[c[0]], drones[c[1]])]
     t_end = time.perf_counter()
     result.duration = t_end - t0
     result.timings = {"estimate": t_est - t0, "detect": t_detect - t_est, "resolve": t_resolve - t_detect,
                       "splice_and_check": t_end - t_resolve}
     return result
+
+
+def decides(a: DroneSnapshot, b: DroneSnapshot) -> bool:
+    """Does this cycle decide the pair? Both owned; or one owned and it is the one that moves (the
+    lower rank); or neither can move (equal unheard ranks) and the owned one has the smaller id
+    (it reports it). Ranks of drones of different monitors never tie otherwise (utm4d.cluster.tiles)."""
+    if a.owned and b.owned:
+        return True
+    if a.owned == b.owned:
+        return False
+    mine, other = (a, b) if a.owned else (b, a)
+    rm, ro = mine.effective_rank(), other.effective_rank()
+    return rm < ro or (rm == ro and mine.id < other.id)
 
 
 def _closest_per_pair(

@@ -105,8 +105,11 @@ async def drone_link(hub: Hub, ws: WebSocket) -> None:
         conn.drone_id = msg.id
         d = hub.register(msg, plan, conn, granted)
         # write-ahead: an accepted plan is in the journal (unless the journal is failing: then the
-        # drone is accepted all the same, counted and shown on /health; see docs/reliability.md)
-        await hub.journal_commit("registrations")
+        # drone is accepted all the same, counted and shown on /health; see docs/reliability.md);
+        # a cluster gateway answers only once the shared state holds it, else asks for a retry
+        if not await hub.confirm_registration(d):
+            await ws.close(code=1013)  # try again later: the drone's client reconnects with back-off
+            return
         await ws.send_text(
             m.dump(
                 m.Accepted(

@@ -349,6 +349,13 @@ class Hub:
             self.unjournalled[what] += 1
         return ok
 
+    async def confirm_registration(self, d: Drone) -> bool:
+        """Before ``accepted``: the registration is journalled (waited for at most ``journal_wait``;
+        accepted unjournalled past it). False: not recorded where the monitoring sees it, the drone
+        must retry (never for the single hub)."""
+        await self.journal_commit("registrations")
+        return True
+
     def detach(self, conn: Any) -> None:
         d = self.drones.get(conn.drone_id or "")
         if d is not None and d.conn is conn:
@@ -481,8 +488,14 @@ class Hub:
                 waypoints = d.hub_waypoints.copy()
                 waypoints[:, :3] += d.deviation
             movable = d.conn is not None and not d.lost and d.conforming
-            snaps.append(DroneSnapshot(d.id, d.priority, d.max_speed, waypoints, offset, anchor, movable))
+            owned, rank = self._ownership(d, movable)
+            snaps.append(DroneSnapshot(d.id, d.priority, d.max_speed, waypoints, offset, anchor, movable, owned, rank))
         return snaps
+
+    def _ownership(self, d: Drone, movable: bool) -> tuple[bool, int | None]:
+        """(may this hub revise it, the rank to resolve it at; None: its priority). The single hub owns
+        every drone; a cluster monitor (utm4d.cluster.monitor) only those in its tiles."""
+        return True, None
 
     async def cycle(self) -> CycleResult:
         """One monitoring cycle (single flight: a call while one runs gets that one's result)."""
@@ -532,12 +545,8 @@ class Hub:
             self._journal_conflict(rec)
         journalled = True
         t_journal = time.perf_counter()
-        if outbox:  # write-ahead, one commit for the whole cycle: a revision a drone holds is journalled
-            journalled = await self.journal_commit("revisions")
-            if not journalled:
-                self.unjournalled["revisions"] += len(outbox) - 1
-                log.warning("%d revision(s) sent before their journal commit (journal %s)", len(outbox),
-                            self.journal.fault if self.journal is not None and self.journal.fault else "slow")
+        if outbox:
+            outbox, journalled = await self._commit_revisions(outbox)
         t_send = time.perf_counter()
         for conn, out in outbox:
             conn.send(out)
@@ -560,6 +569,21 @@ class Hub:
         }
         return res
 
+    async def _commit_revisions(self, outbox: list[tuple[Any, BaseModel]]) -> tuple[list[tuple[Any, BaseModel]], bool]:
+        """Write-ahead, one commit for the whole cycle: a revision a drone holds is journalled. The
+        revisions to send, and whether they were committed before (a cluster monitor writes each to
+        the shared state instead, and sends only those that took)."""
+        journalled = await self.journal_commit("revisions")
+        if not journalled:
+            self.unjournalled["revisions"] += len(outbox) - 1
+            log.warning("%d revision(s) sent before their journal commit (journal %s)", len(outbox),
+                        self.journal.fault if self.journal is not None and self.journal.fault else "slow")
+        return outbox, journalled
+
+    def _closable_pairs(self, seen: set[tuple[str, str]]) -> list[tuple[str, str]]:
+        """Current conflicts this hub closes this cycle: every open pair it no longer detects."""
+        return [p for p in self.conflicts.open_pairs() if p not in seen]
+
     def _track_conflicts(self, res: CycleResult, snaps: list[DroneSnapshot], now: float,
                          now_unix: float) -> dict[tuple[str, str], ConflictRecord]:
         """One current record per drone pair, closed when the pair is no longer detected."""
@@ -580,7 +604,7 @@ class Hub:
                 rec.cycles += 1
             rec.status = "open"
             by_pair[(a, b)] = rec
-        for pair in [p for p in self.conflicts.open_pairs() if p not in seen]:
+        for pair in self._closable_pairs(seen):
             self._journal_conflict(self.conflicts.close(pair, now_unix))
         for ia, ib in res.unresolved:
             rec = by_pair.get(tuple(sorted((snaps[ia].id, snaps[ib].id))))  # type: ignore[arg-type]

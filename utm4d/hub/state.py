@@ -158,6 +158,22 @@ class ConflictBook(Mapping):
             self._retire(rec.id)
         self.next_id = max(self.next_id, rec.id + 1)
 
+    def upsert(self, rec: ConflictRecord) -> None:
+        """A record as another process holds it (a cluster's shared state): added or replaced."""
+        old = self._records.get(rec.id)
+        if old is not None and old.current and not rec.current and self._open.get((old.a, old.b)) == rec.id:
+            del self._open[(old.a, old.b)]
+        if old is None or old.current:
+            if rec.current:
+                self._records[rec.id] = rec
+                self._open[(rec.a, rec.b)] = rec.id
+            else:
+                self._records[rec.id] = rec
+                self._retire(rec.id)
+        else:
+            self._records[rec.id] = rec
+        self.next_id = max(self.next_id, rec.id + 1)
+
     def page(self, limit: int, before: int | None = None) -> dict[str, Any]:
         """Newest first, ids below ``before``: at most ``limit`` current and ``limit`` closed records,
         the totals, and ``next_before`` (the cursor for the next page; None when this one is the last)."""
