@@ -630,6 +630,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
                               conformance_offset=args.conformance_offset, rate_limit=args.rate_limit,
                               rate_burst=max(int(2 * args.rate_limit), 4), read_token=read_token,
                               max_declared_priority=args.max_declared_priority, retention=args.retention)
+    if args.bus is not None or args.role is not None:
+        return _serve_role(args, config)
     journal = hubmod.Journal(args.db)
     try:  # a journal that cannot be created at start is bad input; one failing later is a fault
         journal.create()
@@ -671,6 +673,68 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     asyncio.run(run())
     return EXIT_OK
+
+
+def _check_cluster_options(args: argparse.Namespace) -> None:
+    for name, v, ok, want in (
+            ("--tile-size", args.tile_size, args.tile_size > 0, "a positive number of metres"),
+            ("--block", args.block, args.block >= 1, "a whole number of tiles >= 1"),
+            ("--cluster-max-speed", args.cluster_max_speed, 0 < args.cluster_max_speed <= 300, "m/s in (0, 300]"),
+            ("--lease", args.lease, args.lease is None or args.lease > 0, "a positive number of seconds"),
+            ("--replicas", args.replicas, args.replicas in (1, 3, 5), "1, 3 or 5")):
+        if not ok or (isinstance(v, float) and not math.isfinite(v)):
+            raise UsageError(f"{name}: expected {want}, got {v!r}")
+
+
+def _serve_role(args: argparse.Namespace, config: Any) -> int:
+    """``serve --bus URL --role gateway|monitor``: one component of a cluster (``utm4d.cluster``)."""
+    if args.bus is None or args.role is None:
+        raise UsageError("--bus and --role go together: --bus nats://HOST:PORT --role gateway|monitor")
+    if not args.bus.startswith(("nats://", "tls://")):
+        raise UsageError(f"--bus: expected nats://HOST:PORT, got {args.bus!r}")
+    if args.id is not None and not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", args.id):
+        raise UsageError(f"--id: expected [A-Za-z0-9_-]+ (at most 64), got {args.id!r}")
+    _check_cluster_options(args)
+    from .cluster.launcher import serve_role
+
+    return serve_role(args, config)
+
+
+def cmd_cluster(args: argparse.Namespace) -> int:
+    """``utm4d cluster``: NATS + gateways + monitors on this machine (``utm4d.cluster.launcher``)."""
+    from .cluster.launcher import run_cluster
+
+    for name, v, ok, want in (("--delta", args.delta, args.delta > 0, "a positive number of metres"),
+                              ("--tau", args.tau, args.tau > 0, "a positive number of seconds"),
+                              ("--horizon", args.horizon, args.horizon >= args.tau, "seconds >= --tau"),
+                              ("--gateways", args.gateways, args.gateways >= 1, "at least 1"),
+                              ("--monitors", args.monitors, args.monitors >= 1, "at least 1"),
+                              ("--port", args.port, 1 <= args.port <= 65535 - args.gateways + 1, "a TCP port"),
+                              ("--nats-port", args.nats_port, 0 <= args.nats_port <= 65535, "a TCP port (0: free)"),
+                              ("--lost-after", args.lost_after, args.lost_after > 0, "a positive number of seconds")):
+        if not ok or (isinstance(v, float) and not math.isfinite(v)):
+            raise UsageError(f"{name}: expected {want}, got {v!r}")
+    _check_cluster_options(args)
+    if args.replicas != 1:
+        raise UsageError("--replicas: a one-machine cluster has one NATS server (replicas 1); see docs/cluster.md "
+                         "for a 3-node NATS cluster")
+    return run_cluster(args)
+
+
+def _add_cluster_options(p: argparse.ArgumentParser) -> None:
+    from .cluster.tiles import DEFAULT_MAX_SPEED, DEFAULT_TILE_SIZE
+
+    p.add_argument("--tile-size", type=float, default=DEFAULT_TILE_SIZE, metavar="M",
+                   help=f"side of the airspace tiles the monitors share out, m (default {DEFAULT_TILE_SIZE:g})")
+    p.add_argument("--block", type=int, default=1, metavar="B",
+                   help="tiles per side of an ownership block (default 1; larger: fewer halo tiles per monitor)")
+    p.add_argument("--cluster-max-speed", type=float, default=DEFAULT_MAX_SPEED, metavar="V",
+                   help=f"the fastest drone the cluster admits, m/s: sizes the monitors' halo (default {DEFAULT_MAX_SPEED:g})")
+    p.add_argument("--lease", type=float, default=None, metavar="S",
+                   help="s a member's heartbeat holds its tiles (default min(tau/2, 2.5)): a dead monitor's "
+                        "tiles are taken over within about 1.2 lease")
+    p.add_argument("--replicas", type=int, default=1, metavar="R",
+                   help="JetStream replicas of the shared state (default 1; 3 on a 3-node NATS cluster)")
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -907,6 +971,33 @@ def build_parser() -> argparse.ArgumentParser:
                    help="non-conforming beyond this schedule offset, s (default 2 tau)")
     p.add_argument("--rate-limit", type=float, default=20.0, metavar="N",
                    help="frames/s per drone link; a flood of 2N dropped frames closes it (default 20)")
+    p.add_argument("--bus", default=None, metavar="nats://HOST:PORT",
+                   help="run as one component of a cluster over NATS JetStream (with --role; see docs/cluster.md)")
+    p.add_argument("--role", choices=["gateway", "monitor"], default=None,
+                   help="with --bus: gateway (drone links, read API, live page) or monitor (tiles, the cycle)")
+    p.add_argument("--id", default=None, help="with --bus: this member's id, unique in the cluster (default host-pid)")
+    _add_cluster_options(p)
+    _add_log_level(p, "info")
+
+    p = add("cluster", cmd_cluster, "run a cluster on this machine: NATS JetStream, gateways and monitors")
+    p.add_argument("--data-dir", default="utm4d-cluster", metavar="DIR",
+                   help="NATS store, logs and cluster.json (default ./utm4d-cluster)")
+    p.add_argument("--gateways", type=int, default=2, metavar="G", help="gateways on --port, --port+1, ... (default 2)")
+    p.add_argument("--monitors", type=int, default=2, metavar="M", help="monitors (default 2)")
+    p.add_argument("--host", default="127.0.0.1", help="gateways' listen address (default loopback)")
+    p.add_argument("--port", type=int, default=8765, help="first gateway's TCP port (default 8765)")
+    p.add_argument("--nats-port", type=int, default=0, help="NATS client port on loopback (default 0: a free one)")
+    p.add_argument("--delta", type=float, default=DEFAULT_DELTA, help=f"safety distance, m (default {DEFAULT_DELTA:g})")
+    p.add_argument("--tau", type=float, default=DEFAULT_TAU, help=f"monitoring period, s (default {DEFAULT_TAU:g})")
+    p.add_argument("--horizon", type=float, default=60.0, help="monitoring horizon, s (default 60)")
+    p.add_argument("--margin", type=float, default=None, help="tracking margin, m (default 2)")
+    p.add_argument("--freeze", type=float, default=None, help="freeze window, s (default 2 tau)")
+    p.add_argument("--mode", choices=["continuous", "waypoint"], default="continuous", help="as for serve")
+    p.add_argument("--direction", choices=["joint", "horizontal", "vertical"], default="joint", help="as for serve")
+    p.add_argument("--lost-after", type=float, default=3.0, metavar="S", help="as for serve (default 3)")
+    p.add_argument("--tokens", default="utm4d-tokens.yaml", help="the authority's tokens file, shared by the gateways "
+                   "(default ./utm4d-tokens.yaml; add drones with `utm4d serve --tokens FILE --add-drone ID`)")
+    _add_cluster_options(p)
     _add_log_level(p, "info")
 
     p = add("demo", cmd_demo, "hub + three mocked PX4 drones in one process: the paper's in-flight tests")

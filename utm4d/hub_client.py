@@ -39,8 +39,22 @@ DRONE_PATH = "/ws/drone"
 SPEED_SLACK = 1.05  # accept revisions up to 5 % above max_speed (the hub's own slack)
 
 
+def drone_link_urls(hub: str) -> list[str]:
+    """``http://a:p[,http://b:q...]``: a hub, or the gateways of a cluster (any of them will do; the
+    client moves to the next one when its link is lost) -> their ``ws://.../ws/drone`` URLs."""
+    parts = [h.strip() for h in hub.split(",")]
+    if not all(parts):
+        raise ValueError(f"--hub: expected http://HOST:PORT[,http://HOST:PORT...], got {hub!r}")
+    return [_one_link_url(h) for h in parts]
+
+
 def drone_link_url(hub: str) -> str:
-    """``http://host:port`` (the hub's base URL) -> ``ws://host:port/ws/drone``; ws(s):// kept."""
+    """``http://host:port`` (the hub's base URL) -> ``ws://host:port/ws/drone``; ws(s):// kept. A
+    list (a cluster's gateways, comma-separated) is checked whole; its first URL is returned."""
+    return drone_link_urls(hub)[0]
+
+
+def _one_link_url(hub: str) -> str:
     u = urlsplit(hub if "://" in hub else f"http://{hub}")
     scheme = {"http": "ws", "https": "wss", "ws": "ws", "wss": "wss"}.get(u.scheme)
     if scheme is None or not u.netloc:
@@ -112,7 +126,8 @@ class HubClient:
         backoff: tuple[float, float] = (0.5, 10.0),
         open_timeout: float = 5.0,
     ):
-        self.url = drone_link_url(hub_url)
+        self.urls = drone_link_urls(hub_url)  # several: a cluster's gateways, tried in turn
+        self._at = 0
         self.plan = plan
         self.token = token
         self.epoch = epoch  # UNIX s of plan t = 0; None: taken from the first update()
@@ -138,6 +153,11 @@ class HubClient:
         if epoch is not None:
             self._have_epoch.set()
         self._task: asyncio.Task[None] | None = None
+
+    @property
+    def url(self) -> str:
+        """The drone-link URL in use (or tried next)."""
+        return self.urls[self._at]
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -227,6 +247,11 @@ class HubClient:
                 self.rejected = str(e)
                 log.error("hub %s: %s", self.url, e)
                 return
+            if len(self.urls) > 1:  # another gateway of the cluster: at once, then with back-off
+                self._at = (self._at + 1) % len(self.urls)
+                if self._at != 0:
+                    log.warning("hub: trying the next gateway %s", self.url)
+                    continue
             await asyncio.sleep(delay * random.uniform(0.8, 1.2))
             delay = min(delay * 2, self.backoff[1])
 

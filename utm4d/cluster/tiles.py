@@ -15,6 +15,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 Tile = tuple[int, int]
+DEFAULT_TILE_SIZE = 2000.0  # m
+DEFAULT_MAX_SPEED = 20.0  # m/s: the fastest drone a cluster admits by default (the halo depends on it)
 
 
 def tile_of(x: float, y: float, size: float) -> Tile:
