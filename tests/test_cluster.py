@@ -25,8 +25,6 @@ TILE = 40.0
 HORIZON = 8.0
 MAX_SPEED = 8.0
 
-pytestmark = pytest.mark.xdist_group("cluster")
-
 
 def hub_config(**kw) -> HubConfig:
     return HubConfig(safety_distance=DELTA, tau=TAU, horizon=HORIZON, margin=MARGIN, **kw)
@@ -113,3 +111,118 @@ async def test_cross_border_conflict_is_decided_once_by_one_monitor(nats):
     every = conflicts["current"] + conflicts["past"]
     assert len(every) == 1 and every[0]["drones"] == ["hi", "lo"], every
     assert {r["drone"] for r in every[0]["resolution"]["revisions"]} == {"lo"}
+
+
+async def test_drones_crossing_many_tiles_stay_monitored(nats):
+    """Both drones cross three tiles (owned by both monitors in turn) before they meet, the conflict
+    first inside the horizon only after the crossings: it is found and resolved all the same."""
+    cfg = cluster_config(hub_config(), tile_size=TILE, max_speed=MAX_SPEED)
+    duration = 17.0
+    hi = line("hi", 1, [(-70, 3, 10), (45, 3, 10)], duration)
+    t = np.linspace(0.0, duration, 35)
+    y = np.where(t < 12.0, 12.0, 12.0 - 8.0 * np.clip(1 - np.abs(t - 14.5) / 2.5, 0, 1))
+    wp = np.column_stack([-70 + 115 * t / duration, y, np.full_like(t, 10.0), t])
+    lo_plan = plan_from_dict({"id": "lo", "priority": 0, "max_speed": 7.5, "waypoints": wp.tolist()})
+    path = {tile_of(float(x), 3.0, TILE) for x in np.linspace(-70, 45, 50)}
+    async with InProcessCluster(nats.url, cfg, authority()) as cl:
+        epoch = time.time() + 1.5
+        a_c = HubClient(cl.urls[0], hi, TOKENS["hi"], epoch=epoch)
+        b_c = HubClient(cl.urls[1], lo_plan, TOKENS["lo"], epoch=epoch)
+        async with a_c, b_c:
+            await a_c.wait_accepted(10)
+            await b_c.wait_accepted(10)
+            a, b = SimDrone(a_c), SimDrone(b_c)
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(a.fly(duration + 0.3))
+                tg.create_task(b.fly(duration + 0.3))
+            holders = {t: mon.member for mon in cl.monitors for t in mon.leases.mine() if t in path}
+    first = b_c.revisions.get_nowait()
+    assert first.received_at - epoch > 12.0 - HORIZON  # not before the meeting came into the horizon
+    assert a_c.revision == 0 and b_c.revision >= 1
+    assert len(path) >= 3 and len(set(holders.values())) == 2, holders  # the path ran through both monitors' tiles
+    assert flown_min_distance(a, b) >= DELTA
+
+
+async def test_a_drone_reconnects_to_another_gateway_and_keeps_its_revision(nats):
+    """lo, revised through gateway g0, loses g0 mid-flight (stopped): its client moves to g1 and
+    registers there with its revision; the revision numbering goes on and hi is never revised."""
+    oy = split_offset()
+    hi_plan, lo_plan = crossing(oy, duration=12.0)
+    cfg = cluster_config(hub_config(), tile_size=TILE, max_speed=MAX_SPEED)
+    async with InProcessCluster(nats.url, cfg, authority()) as cl:
+        epoch = time.time() + 1.5
+        hi = HubClient(cl.urls[1], hi_plan, TOKENS["hi"], epoch=epoch)
+        lo = HubClient(",".join(cl.urls), lo_plan, TOKENS["lo"], epoch=epoch, backoff=(0.2, 1.0))
+        async with hi, lo:
+            await hi.wait_accepted(10)
+            await lo.wait_accepted(10)
+            assert lo.url.endswith(f":{cl.servers[0].port}/ws/drone")
+            a, b = SimDrone(hi), SimDrone(lo)
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(a.fly(12.3))
+                tg.create_task(b.fly(12.3))
+
+                async def drop_g0() -> None:
+                    await until(lambda: lo.revision >= 1, 12, "a revision of lo")
+                    rev = lo.revision
+                    await cl.servers[0].stop()  # g0 goes away mid-flight
+                    await until(lambda: lo.connects >= 2 and lo.accepted.is_set() and lo.url.endswith(
+                        f":{cl.servers[1].port}/ws/drone"), 10, "lo on g1")
+                    gw1 = cl.gateways[1]
+                    await until(lambda: "lo" in gw1.known and gw1.known["lo"].conn is not None
+                                and gw1.known["lo"].revision >= rev, 5, "g1 holding lo")
+                tg.create_task(drop_g0())
+    assert hi.revision == 0
+    assert lo.connects >= 2 and lo.rejected is None
+    assert flown_min_distance(a, b) >= DELTA
+    revs = []
+    while not lo.revisions.empty():
+        revs.append(lo.revisions.get_nowait().revision)
+    assert revs == sorted(set(revs)) and revs[0] == 1  # monotonic across the move
+
+
+async def test_nats_restart_loses_no_plan_or_revision(nats, tmp_path):
+    """Plans and revisions are in JetStream's file store: NATS stopped and started again on the same
+    store, the gateways and monitors reconnect, GET /plans is unchanged, the numbering goes on, a
+    new drone registers."""
+    oy = split_offset()
+    hi_plan, lo_plan = crossing(oy, duration=16.0)
+    cfg = cluster_config(hub_config(), tile_size=TILE, max_speed=MAX_SPEED)
+    async with InProcessCluster(nats.url, cfg, authority()) as cl:
+        epoch = time.time() + 1.5
+        hi = HubClient(cl.urls[0], hi_plan, TOKENS["hi"], epoch=epoch)
+        lo = HubClient(cl.urls[1], lo_plan, TOKENS["lo"], epoch=epoch)
+        async with hi, lo:
+            await hi.wait_accepted(10)
+            await lo.wait_accepted(10)
+            a, b = SimDrone(hi), SimDrone(lo)
+            async with asyncio.TaskGroup() as tg:
+                fa = tg.create_task(a.fly(16.3))
+                fb = tg.create_task(b.fly(16.3))
+                await until(lambda: lo.revision >= 1, 12, "a revision of lo")
+                async with httpx.AsyncClient(base_url=cl.urls[0]) as http:
+                    before = (await http.get("/plans/lo")).json()
+                nats.stop()
+                await asyncio.sleep(1.0)
+                nats.start()
+                await until(lambda: all(g.bus.connected for g in cl.gateways) and all(m.bus.connected for m in cl.monitors),
+                            15, "everyone reconnected")
+                await until(lambda: all(m.leases.mine() for m in cl.monitors), 15, "tiles claimed again")
+                rec = await cl.gateways[1].bus.get(DRONES, f"plan.{key_of('lo')}")
+                assert rec is not None and rec[0]["revision"] >= before["revision"]
+                async with httpx.AsyncClient(base_url=cl.urls[0]) as http:
+                    after = (await http.get("/plans/lo")).json()
+                assert after["revision"] >= before["revision"]
+                if after["revision"] == before["revision"]:
+                    np.testing.assert_allclose(after["waypoints"], before["waypoints"])
+                x = HubClient(cl.urls[0], line("x", 1, [(500, 500, 30), (520, 500, 30)], 10.0), TOKENS["x"],
+                              epoch=time.time() + 1.0)
+                async with x:
+                    await x.wait_accepted(10)
+                await asyncio.gather(fa, fb)
+    assert hi.revision == 0 and lo.revision >= before["revision"]
+    assert flown_min_distance(a, b) >= DELTA
+    revs = []
+    while not lo.revisions.empty():
+        revs.append(lo.revisions.get_nowait().revision)
+    assert revs == list(range(1, lo.revision + 1))

@@ -116,6 +116,9 @@ class Bus:
         self.kv: dict[str, Any] = {}
         self.disconnected_since: float | None = None
         self.reconnects = 0
+        self.reconnected = asyncio.Event()
+        self._generation = asyncio.Event()  # set (and replaced) at every reconnect
+        self._cfg: ClusterConfig | None = None
 
     @classmethod
     async def connect(cls, url: str, name: str, timeout: float = 30.0) -> "Bus":
@@ -135,6 +138,9 @@ class Bus:
             bus = holder.get("bus")
             if bus is not None:
                 bus.reconnects += 1
+                bus.reconnected.set()
+                bus._generation.set()
+                bus._generation = asyncio.Event()
                 if bus.disconnected_since is not None:
                     log.warning("nats %s: reconnected after %.1f s", url, time.time() - bus.disconnected_since)
                 bus.disconnected_since = None
@@ -193,6 +199,26 @@ class Bus:
             name=EVENTS_STREAM, subjects=[f"{EVENTS}.>"], storage=file, max_msgs=10_000, num_replicas=r,
             discard=api.DiscardPolicy.OLD))
         await self.check_settings(cfg)
+        self._cfg = cfg
+
+    async def next_reconnect(self) -> None:
+        """Return at the next reconnect (consumers created before it may be gone with a restarted NATS)."""
+        await self._generation.wait()
+
+    async def maintain(self) -> None:
+        """After each reconnect, create again what a restarted NATS lost (the in-memory buckets and
+        streams: leases, telemetry), forever (a task of the role that owns this bus)."""
+        while True:
+            await self.reconnected.wait()
+            self.reconnected.clear()
+            for attempt in range(40):
+                try:
+                    if self._cfg is not None:
+                        await self.setup(self._cfg)
+                    break
+                except Exception as e:  # noqa: BLE001 - JetStream still recovering
+                    log.debug("nats %s: set-up after reconnect: %s", self.url, e)
+                    await asyncio.sleep(0.25)
 
     async def _bucket(self, name: str, **kw: Any) -> Any:
         try:
@@ -282,21 +308,33 @@ class Bus:
         """Feed every current and future entry of ``keys`` (a KV pattern) to ``on_entry(key, value,
         revision)`` (value None: deleted), forever; ``ready`` is set once the current ones are in.
         Restarts the watch (from the current values) if it fails, e.g. across a NATS restart."""
+        async def feed(watcher: Any) -> None:
+            async for e in watcher:
+                if e is None:
+                    if ready is not None:
+                        ready.set()
+                    continue
+                deleted = e.operation in ("DEL", "PURGE")
+                try:
+                    on_entry(e.key, None if deleted else loads(e.value), e.revision)
+                except Exception:  # noqa: BLE001 - a bad entry must not stop the watch
+                    log.exception("%s %s: entry %s not applied", bucket, keys, e.key)
+
         while True:
             watcher = None
             try:
                 watcher = await self.kv[bucket].watch(keys)
-                async for e in watcher:
-                    if e is None:
-                        if ready is not None:
-                            ready.set()
-                        continue
-                    deleted = e.operation in ("DEL", "PURGE")
-                    try:
-                        on_entry(e.key, None if deleted else loads(e.value), e.revision)
-                    except Exception:  # noqa: BLE001 - a bad entry must not stop the watch
-                        log.exception("%s %s: entry %s not applied", bucket, keys, e.key)
-                raise nats.errors.Error("watch ended")
+                reader = asyncio.ensure_future(feed(watcher))
+                again = asyncio.ensure_future(self.next_reconnect())
+                try:
+                    await asyncio.wait({reader, again}, return_when=asyncio.FIRST_COMPLETED)
+                finally:
+                    for t in (reader, again):
+                        t.cancel()
+                    await asyncio.gather(reader, again, return_exceptions=True)
+                if reader.done() and not reader.cancelled() and reader.exception() is not None:
+                    raise reader.exception()  # type: ignore[misc]
+                raise nats.errors.Error("watch ended or NATS reconnected")
             except asyncio.CancelledError:
                 if watcher is not None:
                     with _quiet():

@@ -63,6 +63,7 @@ class Gateway(ClusterMember):
         await self.leases.heartbeat()
         tasks = [
             asyncio.create_task(self.leases.run(), name="gateway-leases"),
+            asyncio.create_task(self.bus.maintain(), name="gateway-bus"),
             asyncio.create_task(self.run_mirrors(), name="gateway-mirrors"),
             asyncio.create_task(self._publisher(), name="gateway-telemetry"),
             asyncio.create_task(self._writer(), name="gateway-writer"),
@@ -330,15 +331,18 @@ class Gateway(ClusterMember):
         stats = await self.bus.nc.subscribe(f"{STATS}.>", cb=on_stats_msg)
         events = None
         try:
-            while events is None:
-                try:
-                    events = await self.bus.js.subscribe(f"{EVENTS}.>", cb=on_event, ordered_consumer=True,
-                                                         deliver_policy=api.DeliverPolicy.NEW)
-                except Exception as e:  # noqa: BLE001 - stream not ready yet / NATS away
-                    log.debug("events: %s", e)
-                    await asyncio.sleep(0.5)
-            while True:
-                await asyncio.sleep(3600)
+            while True:  # (again after each reconnect: a restarted NATS lost the consumer)
+                while events is None:
+                    try:
+                        events = await self.bus.js.subscribe(f"{EVENTS}.>", cb=on_event, ordered_consumer=True,
+                                                             deliver_policy=api.DeliverPolicy.NEW)
+                    except Exception as e:  # noqa: BLE001 - stream not ready yet / NATS away
+                        log.debug("events: %s", e)
+                        await asyncio.sleep(0.5)
+                await self.bus.next_reconnect()
+                with contextlib.suppress(Exception):
+                    await events.unsubscribe()
+                events = None
         finally:
             for s in (stats, events):
                 if s is not None:

@@ -95,6 +95,7 @@ class Monitor(ClusterMember):
         await self.leases.check_unique()
         await self.leases.heartbeat()
         tasks = [asyncio.create_task(self.leases.run(), name="monitor-leases"),
+                 asyncio.create_task(self.bus.maintain(), name="monitor-bus"),
                  asyncio.create_task(self.run_mirrors(), name="monitor-mirrors"),
                  asyncio.create_task(self._writer(), name="monitor-writer")]
         try:
