@@ -34,7 +34,7 @@ from pydantic import BaseModel
 
 from ..hub.config import SPEED_SLACK
 from ..hub.cycle import CycleResult
-from ..hub.state import ConflictBook, ConflictRecord, Drone, Sample
+from ..hub.state import ConflictBook, ConflictRecord, Drone, Sample, percentiles
 from ..plans import position_at
 from .bus import CONFLICTS, DRONES, EVENTS, META, STATS, TEL_STREAM, Bus, BusError, ClusterConfig, PlanRecord, dumps, key_of, loads, tile_subjects
 from .shared import HISTORY_KEPT, ClusterMember, RemoteLink
@@ -141,7 +141,10 @@ class Monitor(ClusterMember):
 
     async def _on_telemetry(self, msg: Any) -> None:
         row = loads(msg.data)
+        now = time.time()
         drone_id, t = row[0], float(row[1]) - self.t_ref
+        if now - row[1] < 5.0:  # live (not a replayed last sample): gateway receipt to here, s
+            self.telemetry_latency.append(now - float(row[1]), now)
         s = Sample(t, np.array(row[2:5], dtype=float), np.array(row[5:8], dtype=float), float(row[8]), int(row[9]))
         self.telemetry_in += 1
         d = self.known.get(drone_id)
@@ -326,6 +329,7 @@ class Monitor(ClusterMember):
                    "revisions": self.last_cycle.get("revisions"), "timings_s": res.timings if res is not None else None,
                    "tiles": sorted(self.leases.mine()), "in_view": len(self.drones),
                    "owned": sum(1 for v in self._own.values() if v[0]), "telemetry_in": self.telemetry_in,
+                   "telemetry_latency_s": percentiles(self.telemetry_latency.values(start - tau)),
                    "takeovers": self.takeovers[-5:]}
             self.recent_cycles.append(rec)
             with contextlib.suppress(Exception):
