@@ -690,8 +690,8 @@ def _serve_role(args: argparse.Namespace, config: Any) -> int:
     """``serve --bus URL --role gateway|monitor``: one component of a cluster (``utm4d.cluster``)."""
     if args.bus is None or args.role is None:
         raise UsageError("--bus and --role go together: --bus nats://HOST:PORT --role gateway|monitor")
-    if not args.bus.startswith(("nats://", "tls://")):
-        raise UsageError(f"--bus: expected nats://HOST:PORT, got {args.bus!r}")
+    if not all(u.strip().startswith(("nats://", "tls://")) for u in args.bus.split(",")):
+        raise UsageError(f"--bus: expected nats://HOST:PORT[,nats://HOST:PORT...], got {args.bus!r}")
     if args.id is not None and not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", args.id):
         raise UsageError(f"--id: expected [A-Za-z0-9_-]+ (at most 64), got {args.id!r}")
     _check_cluster_options(args)
