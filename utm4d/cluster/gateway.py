@@ -37,6 +37,7 @@ from .tiles import tile_of
 log = logging.getLogger("utm4d.cluster")
 
 VIEW_PERIOD = 1.0  # s between the samples a gateway shares with the others' read views
+REGISTRATION_COMMIT_TIMEOUT = 15.0  # s for the plan record to be in JetStream before the drone is asked to retry
 TEL_QUEUE = 200_000  # samples queued for NATS at most (beyond: dropped and counted)
 
 
@@ -120,7 +121,7 @@ class Gateway(ClusterMember):
     async def confirm_registration(self, d: Drone) -> bool:
         """Write the plan record (compare-and-set) and the link record; True once JetStream has them."""
         try:
-            await asyncio.wait_for(self._commit_registration(d), self.config.register_timeout)
+            await asyncio.wait_for(self._commit_registration(d), REGISTRATION_COMMIT_TIMEOUT)
             return True
         except Exception as e:  # noqa: BLE001 - NATS down or slow: the drone retries, uncleared
             log.warning("gateway %s: registration of %s not recorded in the shared state (%s: %s); "

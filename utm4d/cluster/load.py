@@ -41,6 +41,8 @@ import numpy as np
 from ..loadtest import SimLink, _cpu_seconds, make_plans
 from .launcher import free_port
 
+REGISTER_BATCH = 250  # links registering at once
+
 
 def _tokens(path: Path, plans: list[dict[str, Any]]) -> dict[str, str]:
     import secrets
@@ -50,6 +52,21 @@ def _tokens(path: Path, plans: list[dict[str, Any]]) -> dict[str, str]:
     with os.fdopen(fd, "w") as f:
         f.write("".join(f"{p['id']}: {{token: {tokens[p['id']]}, priority: {p['priority']}}}\n" for p in plans))
     return tokens
+
+
+async def _link(ln: SimLink, stop: asyncio.Event, phase: float) -> None:
+    """A simulated drone that, like HubClient, registers again when the gateway asks it to (1013)."""
+    from websockets.exceptions import ConnectionClosed
+
+    for attempt in range(20):
+        try:
+            return await ln.run(stop, phase)
+        except ConnectionClosed as e:
+            if ln.accepted.is_set() or e.rcvd is None or e.rcvd.code != 1013:
+                raise
+            ln.retries = getattr(ln, "retries", 0) + 1
+            await asyncio.sleep(min(0.5 * 2 ** attempt, 5.0))
+    raise RuntimeError(f"{ln.id}: not registered after 20 attempts")
 
 
 def _pct(values: list[float]) -> dict[str, Any]:
@@ -102,14 +119,20 @@ async def run_load(drones: int = 5000, gateways: int = 2, monitors: int = 2, dur
             links = [SimLink(urls[k % gateways], p, tokens[p["id"]], epoch, rate) for k, p in enumerate(plans)]
             stop = asyncio.Event()
             rnd = random.Random(seed)
-            tasks = []
-            for k, ln in enumerate(links):  # ramp: 200 registrations at a time
-                tasks.append(asyncio.create_task(ln.run(stop, rnd.uniform(0, 1.0 / rate))))
-                if k % 200 == 199:
-                    await asyncio.sleep(0.2)
+            tasks: list[asyncio.Task[None]] = []
+            reg_start = time.monotonic()
             try:
-                ready = asyncio.gather(*(ln.accepted.wait() for ln in links))
-                await asyncio.wait_for(asyncio.shield(ready), 300)
+                for k in range(0, len(links), REGISTER_BATCH):  # registrations in batches, each one awaited
+                    batch = links[k:k + REGISTER_BATCH]
+                    tasks += [asyncio.create_task(_link(ln, stop, rnd.uniform(0, 1.0 / rate))) for ln in batch]
+                    deadline = time.monotonic() + 300
+                    while not all(ln.accepted.is_set() for ln in batch):
+                        dead = [t for t in tasks if t.done()]
+                        if dead or time.monotonic() > deadline:
+                            why = dead[0].exception() if dead and not dead[0].cancelled() else "timeout"
+                            raise RuntimeError(f"registration {k}..{k + len(batch)}: {why!r}")
+                        await asyncio.sleep(0.05)
+                registration_s = time.monotonic() - reg_start
                 await asyncio.sleep(2.0 / rate + 2 * tau)  # every link streaming, the monitors' cycles with all of them
                 async with httpx.AsyncClient(timeout=60) as http:
                     stats0 = [(await http.get(f"{u}/stats")).json() for u in urls]
@@ -187,6 +210,7 @@ async def run_load(drones: int = 5000, gateways: int = 2, monitors: int = 2, dur
             "drones": drones, "gateways": gateways, "monitors": monitors, "side_m": side, "tile_size_m": tile_size,
             "block": block, "rate_hz": rate, "tau_s": tau, "safety_distance_m": delta, "horizon_s": horizon,
             "duration_s": round(elapsed, 2),
+            "registration_s": round(registration_s, 1), "registrations_per_s": round(drones / registration_s, 1),
             "monitors_in_window": per_monitor, "gateways_in_window": gw,
             "nats": {"cpu_cores": round(nats_cores, 3),
                      "messages_in_per_s_per_core": round(sent / elapsed / nats_cores, 1) if nats_cores > 0 else None},
@@ -199,6 +223,7 @@ async def run_load(drones: int = 5000, gateways: int = 2, monitors: int = 2, dur
             "client_errors": sum(len(ln.errors) for ln in links),
             "client_error_samples": [e for ln in links for e in ln.errors][:5],
             "client_failures": failures[:5], "revisions_received": sum(ln.revisions for ln in links),
+            "registrations_retried": sum(getattr(ln, "retries", 0) for ln in links),
         }
         late = sum(v["late"] for v in per_monitor.values())
         missed = sum(v["slots_missed"] for v in per_monitor.values())
@@ -227,13 +252,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--block", type=int, default=6)
     ap.add_argument("--horizon", type=float, default=60.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workdir", default=None, help="keep the cluster's data and logs here (default: a temporary directory)")
     args = ap.parse_args(argv)
     for name in ("drones", "gateways", "monitors", "duration", "rate", "tau", "delta", "side", "tile_size", "block"):
         if not getattr(args, name) > 0:
             print(f"utm4d.cluster.load: --{name.replace('_', '-')}: must be positive", file=sys.stderr)
             return 2
     res = asyncio.run(run_load(args.drones, args.gateways, args.monitors, args.duration, args.rate, args.tau,
-                               args.delta, args.side, args.tile_size, args.block, args.horizon, args.seed))
+                               args.delta, args.side, args.tile_size, args.block, args.horizon, args.seed,
+                               args.workdir))
     print(json.dumps(res, indent=2))
     return 0 if all(t["met"] for t in res["targets"].values()) else 1
 
