@@ -9,7 +9,8 @@ import pytest
 from utm4d.vehicle_model import (PX4Params, VehicleModel, response_lag, step_metrics,
                                  step_response)
 
-QUIET = replace(PX4Params(), DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0, HOLD_DRIFT_XY=0.0, HOLD_DRIFT_Z=0.0)
+QUIET = replace(PX4Params(), DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0, HOLD_DRIFT_XY=0.0, HOLD_DRIFT_Z=0.0,
+                EKF_VEL_BIAS_XY=0.0, EKF_VEL_BIAS_Z=0.0)
 
 
 def test_defaults_are_px4_defaults():
@@ -38,9 +39,10 @@ def test_horizontal_step_matches_px4_sitl(axis, amplitude):
 def test_vertical_step_matches_px4_sitl(amplitude):
     t, v = step_response("z", amplitude, 3.0)
     m = step_metrics(t, v, amplitude)
-    assert 0.15 <= m["dead_time"] <= 0.25, m
-    assert 0.3 <= m["t63"] <= 0.7, m
-    assert 0.01 <= m["overshoot"] <= 0.06, m
+    # PX4 SITL today (sitl/px4_steps.py): 0.11 s, 63 % in 0.26-0.37 s, 5-13 % overshoot
+    assert 0.1 <= m["dead_time"] <= 0.25, m
+    assert 0.25 <= m["t63"] <= 0.5, m
+    assert 0.01 <= m["overshoot"] <= 0.15, m
 
 
 def test_low_drag_step_matches_px4_sitl():
@@ -58,7 +60,7 @@ def test_drag_is_what_makes_the_creep():
     assert v_low[-1] > v_drag[-1] + 0.2
 
 
-@pytest.mark.parametrize("axis,lo,hi", [("x", 0.5, 0.7), ("y", 0.5, 0.7), ("z", 0.25, 0.35)])
+@pytest.mark.parametrize("axis,lo,hi", [("x", 0.5, 0.7), ("y", 0.5, 0.7), ("z", 0.12, 0.35)])
 def test_response_lags_the_command_like_px4(axis, lo, hi):
     lags = [response_lag(axis, duration=30.0, seed=seed) for seed in range(3)]
     assert lo <= np.median(lags) <= hi, lags
@@ -290,21 +292,14 @@ def test_offboard_velocity_bypasses_the_auto_mode_acceleration_and_jerk_limits()
     assert a_pos <= par.MPC_ACC_HOR_MAX + 0.05
 
 
-def test_carrot_on_the_model_is_not_more_ideal_than_on_px4_sitl():
-    """The issue's carrot reference run on PX4 SITL, flown on the model (median of seeds 0-2): the
-    time errors, set by how fast the drone gets going from rest, add up to at least SITL's over the
-    two plans and are within 0.8-2x on each; the space errors within a factor 1.6 either way."""
+def test_carrot_on_the_model_is_within_0_7_to_1_5_of_real_px4_sitl():
+    """The plain carrot on real PX4 SITL (3 flights per plan, 2026-12-15), flown on the model (median
+    of seeds 0-2): issue 12's criterion, space and time error means within 0.7-1.5x of PX4's."""
     from pathlib import Path
 
-    from utm4d.vehicle_model import SITL_CARROT, carrot_validation
+    from utm4d.calibration import SITL_CARROT, carrot_validation
 
     got = carrot_validation(Path(__file__).resolve().parents[1] / "flightplans")
-    for key in ("time_mean", "time_max"):
-        model = sum(got[n][key] for n in SITL_CARROT)
-        sitl = sum(ref[key] for ref in SITL_CARROT.values())
-        assert sitl <= model <= 1.5 * sitl, (key, got)
     for name, ref in SITL_CARROT.items():
-        g = got[name]
-        for key in ("time_mean", "time_max"):
-            assert 0.8 * ref[key] <= g[key] <= 2.0 * ref[key], (name, key, g[key], ref[key])
-        assert ref["space_mean"] / 1.6 <= g["space_mean"] <= 1.6 * ref["space_mean"], (name, g)
+        for key in ("space_mean", "time_mean"):
+            assert 0.7 * ref[key] <= got[name][key] <= 1.5 * ref[key], (name, key, got[name][key], ref[key])

@@ -45,6 +45,8 @@ SAFETY_DISTANCE = 10.0  # m, delta of the paper's in-flight tests
 TAU = 5.0  # s
 HORIZON = 60.0  # s: the whole plan is in view from the registration on
 START_LEAD = 16.0  # s from launch to plan t = 0: connect, arm, take off to 10 m, reach the first waypoint
+START_LEAD_PX4 = 35.0  # s, the same on real PX4 SITL (armable ~4 s after start, slower take-off and holds)
+PX4_MARGIN = 3.0  # m, the hub's tracking margin with real PX4 vehicles (--px4)
 SETTLE = 1.5  # s flown after the last plan's last waypoint time
 FINISH_TOLERANCE = 0.5  # s, "on schedule" (the paper: 37.46 / 37.51 s for 37.5 s)
 ARRIVE_RADIUS = 0.5  # m from the final waypoint that counts as "reached" for the live line
@@ -77,11 +79,12 @@ class DemoConfig:
     tau: float = TAU  # s
     horizon: float = HORIZON  # s
     margin: float | None = None  # m; None: the hub's DEFAULT_MARGIN
-    start_lead: float = START_LEAD  # s
+    start_lead: float | None = None  # s; None: START_LEAD (mock) or START_LEAD_PX4 (real PX4)
     settle: float = SETTLE  # s
     seed: int | None = 0  # mock vehicles' random seed (drift); vehicle i uses seed + i
     plans: Sequence[Plan] | None = None  # default: the packaged uav0-2 (or flightplans/ when present)
     default_follower: str | None = None  # None: utm4d.follower.DEFAULT_FOLLOWER
+    px4: str | None = None  # a PX4 SITL build folder: fly real PX4 SIH instances instead of the mock
     status: Any = None  # a utm4d.progress.FleetStatus fed with every flight's samples and events
 
 
@@ -363,6 +366,17 @@ class _Progress:
                         f"(within {ARRIVE_RADIUS:g} m) at t={s.t:.2f} s")
 
 
+def free_udp_port() -> int:
+    """A UDP port free right now on 127.0.0.1 (for MAVSDK's ``udpin``)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ---------------------------------------------------------------------------------------------
+# The run (async I/O layer)
+
+
 def _with_status(forward: Callable[[Any], Any] | None, status: Any) -> Callable[[Any], Any] | None:
     """``forward`` (the hub link's sample hook), then the status line's bookkeeping."""
     if status is None:
@@ -381,17 +395,6 @@ def _status_events(status: Any, plan: Plan, epoch: float) -> Callable[[str], Any
         return None
     status.add(plan.id, float(plan.waypoints[-1, 3]), epoch)
     return lambda text: status.event(plan.id, text)
-
-
-def free_udp_port() -> int:
-    """A UDP port free right now on 127.0.0.1 (for MAVSDK's ``udpin``)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-# ---------------------------------------------------------------------------------------------
-# The run (async I/O layer)
 
 
 async def run_demo(config: DemoConfig | None = None, on_event: Callable[[DemoEvent], Any] | None = None,
@@ -416,49 +419,75 @@ async def run_demo(config: DemoConfig | None = None, on_event: Callable[[DemoEve
     plans = list(cfg.plans) if cfg.plans is not None else default_plans(spec.drones)
     default_follower = cfg.default_follower or DEFAULT_FOLLOWER
     followers = {p.id: spec.followers.get(p.id, default_follower) for p in plans}
-    margin = hubmod.DEFAULT_MARGIN if cfg.margin is None else float(cfg.margin)
+    px4 = cfg.px4 is not None
+    # real PX4 tracks worse than the mock, and worse still on a loaded machine (its flights here:
+    # up to 0.6 m off the plan and 0.3 s late; a run beside a full test suite came within 9.75 m
+    # at the 2 m default): a wider tracking margin when the hub resolves for real autopilots
+    default_margin = max(hubmod.DEFAULT_MARGIN, PX4_MARGIN) if px4 else hubmod.DEFAULT_MARGIN
+    margin = default_margin if cfg.margin is None else float(cfg.margin)
     # every drone follows (logs) until the last plan is over + settle: the pairwise distances cover the
     # whole scenario and a late drone still gets a finish time; it costs no wall time
     t_last = max(float(p.waypoints[-1, 3]) for p in plans)
     settle = {p.id: cfg.settle + t_last - float(p.waypoints[-1, 3]) for p in plans}
     stop = stop or asyncio.Event()
     t_launch = time.time()
-    start_dt = datetime.now(timezone.utc) + timedelta(seconds=cfg.start_lead)
-    start = start_dt.timestamp()
+    lead = cfg.start_lead if cfg.start_lead is not None else (START_LEAD_PX4 if px4 else START_LEAD)
 
-    with tempfile.TemporaryDirectory(prefix="utm4d-demo-") as tmp:
-        tokens_path = Path(tmp) / "tokens.yaml"
-        # the demo is the authority of its own scenario: each drone's rank is its plan's
-        tokens = {p.id: hubmod.add_drone(tokens_path, p.id, p.priority, p.max_speed) for p in plans}
-        hub_cfg = hubmod.HubConfig(safety_distance=cfg.safety_distance, tau=cfg.tau, horizon=cfg.horizon,
-                                   margin=margin)
-        hub = hubmod.Hub(hub_cfg, hubmod.TokenStore(tokens_path), hubmod.Journal(Path(tmp) / "journal.sqlite"))
-        watcher = _Watcher(hub, start, on_event, cfg.safety_distance, resolve_once=spec.resolve_once)
-        mock_cfgs = fleet_configs(plans, base_port=free_udp_port(), armable_after_s=0.0, seed=cfg.seed)
-        for c in mock_cfgs[1:]:
-            c.target_port = free_udp_port()
-        vehicles = [MockVehicle(c) for c in mock_cfgs]
-        results: dict[str, Any] = {}
-        clients: dict[str, Any] = {}
-        async with hubmod.HubServer(hub) as server:
-            watcher.emit("info", None, f"hub on {server.url}; {len(plans)} mocked PX4 vehicles; plan t=0 in "
-                         f"{cfg.start_lead:g} s; " + ", ".join(f"{p.id} ({followers[p.id]})" for p in plans))
-            if serve is not None:
-                watcher.emit("info", None, f"live page: {server.url}/ (the hub stays up after the run until Ctrl-C)")
-            started: list[Any] = []
-            try:
-                for v in vehicles:
-                    await v.start()
-                    started.append(v)
+    async with contextlib.AsyncExitStack() as vehicles:
+        # the autopilots first (a real PX4 takes ~1 s to start), so that the plan clock starts
+        # ``lead`` s after they are all up
+        if px4:
+            from . import px4sitl
+            from .mock_vehicle import DEFAULT_HOME, plan_home
 
-                async def one(plan: Plan, mock_cfg: Any) -> None:
+            urls = []
+            for i, p in enumerate(plans):
+                task = asyncio.ensure_future(asyncio.to_thread(px4sitl.start, cfg.px4,
+                                                               home=plan_home(p, DEFAULT_HOME, i)))
+                try:
+                    inst = await asyncio.shield(task)
+                except asyncio.CancelledError:  # the start goes on in its thread: stop what it starts
+                    with contextlib.suppress(Exception):
+                        await asyncio.to_thread((await task).stop)
+                    raise
+                vehicles.push_async_callback(asyncio.to_thread, inst.stop)
+                urls.append(inst.url)
+            what = f"{len(plans)} real PX4 SITL (SIH) instances"
+        else:
+            mock_cfgs = fleet_configs(plans, base_port=free_udp_port(), armable_after_s=0.0, seed=cfg.seed)
+            for c in mock_cfgs[1:]:
+                c.target_port = free_udp_port()
+            for c in mock_cfgs:
+                await vehicles.enter_async_context(MockVehicle(c))
+            urls = [f"udpin://127.0.0.1:{c.port}" for c in mock_cfgs]
+            what = f"{len(plans)} mocked PX4 vehicles"
+        start_dt = datetime.now(timezone.utc) + timedelta(seconds=lead)
+        start = start_dt.timestamp()
+        with tempfile.TemporaryDirectory(prefix="utm4d-demo-") as tmp:
+            tokens_path = Path(tmp) / "tokens.yaml"
+            # the demo is the authority of its own scenario: each drone's rank is its plan's
+            tokens = {p.id: hubmod.add_drone(tokens_path, p.id, p.priority, p.max_speed) for p in plans}
+            hub_cfg = hubmod.HubConfig(safety_distance=cfg.safety_distance, tau=cfg.tau, horizon=cfg.horizon,
+                                       margin=margin)
+            hub = hubmod.Hub(hub_cfg, hubmod.TokenStore(tokens_path), hubmod.Journal(Path(tmp) / "journal.sqlite"))
+            watcher = _Watcher(hub, start, on_event, cfg.safety_distance, resolve_once=spec.resolve_once)
+            results: dict[str, Any] = {}
+            clients: dict[str, Any] = {}
+            async with hubmod.HubServer(hub) as server:
+                watcher.emit("info", None, f"hub on {server.url}; {what}; plan t=0 in {lead:g} s; "
+                             + ", ".join(f"{p.id} ({followers[p.id]})" for p in plans))
+                if serve is not None:
+                    watcher.emit("info", None, f"live page: {server.url}/ (the hub stays up after the run until Ctrl-C)")
+
+                async def one(plan: Plan, url: str) -> None:
                     async with flight_link(server.url, plan, tokens[plan.id], start_dt) as hooks:
                         clients[plan.id] = hooks["client"]
                         progress = _Progress(watcher, plan, _with_status(hooks["on_sample"], cfg.status))
                         client = hooks["client"]
                         client.on_revision = lambda u, pr=progress: pr.revised(u.plan.waypoints)
-                        r = await fly(plan, f"udpin://127.0.0.1:{mock_cfg.port}", follower=followers[plan.id],
-                                      start_at=start_dt, settle_s=settle[plan.id], connect_timeout_s=20.0, stop=stop,
+                        r = await fly(plan, url, follower=followers[plan.id],
+                                      start_at=start_dt, settle_s=settle[plan.id],
+                                      connect_timeout_s=60.0 if px4 else 20.0, stop=stop,
                                       plan_updates=hooks["plan_updates"], on_sample=progress,
                                       drones_in_process=drones_in_process or len(plans),
                                       name=f"fly {plan.id}", on_event=_status_events(cfg.status, plan, start))
@@ -472,31 +501,28 @@ async def run_demo(config: DemoConfig | None = None, on_event: Callable[[DemoEve
                 watch = asyncio.create_task(watcher.run(), name="utm4d-demo-watch")
                 try:
                     async with asyncio.TaskGroup() as tg:
-                        for p, c in zip(plans, mock_cfgs):
-                            tg.create_task(one(p, c), name=f"utm4d-demo-{p.id}")
+                        for p, url in zip(plans, urls):
+                            tg.create_task(one(p, url), name=f"utm4d-demo-{p.id}")
                 finally:
                     watch.cancel()
                     with contextlib.suppress(asyncio.CancelledError):
                         await watch
                     watcher.poll()
-            finally:
-                for v in reversed(started):
-                    await v.stop()
-            conflicts = [c.to_dict() for c in hub.conflicts.values()]
-            drones = [
-                drone_report(p, followers[p.id], results[p.id].status, clients[p.id].revision,
-                             results[p.id].metrics, results[p.id].waypoints)
-                for p in plans
-            ]
-            logs = {p.id: results[p.id].log for p in plans}
-            result = DemoResult(
-                cfg.scenario, spec.title, spec.figure, cfg.safety_distance, cfg.tau, margin, start,
-                time.time() - t_launch, drones, pair_distances(logs, cfg.safety_distance), conflicts,
-                watcher.events, logs, {p.id: np.asarray(results[p.id].waypoints) for p in plans},
-                {p.id: p.waypoints for p in plans}, {p.id: list(results[p.id].events) for p in plans},
-            )
-            if serve is not None and not stop.is_set():  # the summary first, then the hub stays up
-                await serve(server.url, result)
+                conflicts = [c.to_dict() for c in hub.conflicts.values()]
+                drones = [
+                    drone_report(p, followers[p.id], results[p.id].status, clients[p.id].revision,
+                                 results[p.id].metrics, results[p.id].waypoints)
+                    for p in plans
+                ]
+                logs = {p.id: results[p.id].log for p in plans}
+                result = DemoResult(
+                    cfg.scenario, spec.title, spec.figure, cfg.safety_distance, cfg.tau, margin, start,
+                    time.time() - t_launch, drones, pair_distances(logs, cfg.safety_distance), conflicts,
+                    watcher.events, logs, {p.id: np.asarray(results[p.id].waypoints) for p in plans},
+                    {p.id: p.waypoints for p in plans}, {p.id: list(results[p.id].events) for p in plans},
+                )
+                if serve is not None and not stop.is_set():  # the summary first, then the hub stays up
+                    await serve(server.url, result)
     return result
 
 
@@ -600,6 +626,13 @@ def cli_demo(args: Any) -> int:
         p = Path(args.plot)
         if p.exists() and not p.is_dir():
             raise ValueError(f"--plot: {p} exists and is not a directory")
+    if getattr(args, "px4", None) is not None:
+        from .px4sitl import Px4Error, check_build
+
+        try:
+            check_build(args.px4)
+        except Px4Error as e:
+            raise ValueError(f"--px4: {e}") from None
     from .flight import setup_logging
 
     setup_logging(args.log_level)  # also routes MAVSDK's own log lines through logging
@@ -664,17 +697,21 @@ def cli_demo(args: Any) -> int:
             loop.add_signal_handler(sig, interrupt)
         try:
             config = DemoConfig(scenario=args.scenario, seed=args.seed, default_follower=getattr(args, "follower", None),
-                                status=fleet)
+                                px4=getattr(args, "px4", None), status=fleet)
             async with progress.ticker(line, fleet.text):
                 return await run_demo(config, on_event, stop, serve=hold if getattr(args, "serve", False) else None)
         finally:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)
 
+    from .px4sitl import Px4Error
     from .vehicle_link import VehicleError, VehicleTimeout
 
     try:
         result = asyncio.run(main())
+    except Px4Error as e:
+        print(f"utm4d: error: demo: {e}", file=sys.stderr)
+        return 1
     except asyncio.CancelledError:
         print("utm4d demo: interrupted", file=sys.stderr)
         return 130

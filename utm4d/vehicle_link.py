@@ -27,6 +27,7 @@ import pymap3d
 log = logging.getLogger("utm4d.fly")
 
 DEFAULT_CONNECT = "udpin://0.0.0.0:14540"  # PX4 SITL's offboard-API port, instance 0
+TAKEOFF_ACCEPT_M = 1.5  # m short of the take-off altitude at which PX4's switch to HOLD ends it
 WORKERS_PER_DRONE = 6  # executor threads one drone may occupy at once (setpoint + actions + getters)
 
 
@@ -319,9 +320,27 @@ class VehicleLink:
             raise VehicleError(f"{self.name}: takeoff refused: {e.result.name}") from None
         t = self.telemetry
         # the landed state (EXTENDED_SYS_STATE, 5 Hz) leaves TAKING_OFF when the takeoff is done;
-        # the flight mode comes with the 1 Hz HEARTBEAT and may still show the old one
-        await self.wait_for(lambda: t.position_ned is not None and -t.position_ned[2] >= altitude_m - 0.3
-                            and t.landed_state == "IN_AIR", timeout_s, f"takeoff to {altitude_m:.1f} m")
+        # the flight mode comes with the 1 Hz HEARTBEAT and may still show the old one. PX4's
+        # take-off altitude is above home, whose local NED z is not always 0 (EKF height drift
+        # before arming): measured from there. PX4 may also end its take-off (AUTO.TAKEOFF -> HOLD)
+        # short of the target by its acceptance radius, and hold there
+        loop = asyncio.get_running_loop()
+        since = loop.time()
+
+        def done() -> bool:
+            if t.position_ned is None or t.landed_state != "IN_AIR":
+                return False
+            alt = self.home_down() - float(t.position_ned[2])
+            return alt >= altitude_m - 0.3 or (t.flight_mode == "HOLD" and alt >= altitude_m - TAKEOFF_ACCEPT_M
+                                               and loop.time() - since > 3.0)
+
+        await self.wait_for(done, timeout_s, f"takeoff to {altitude_m:.1f} m")
+
+    def home_down(self) -> float:
+        """The home position's local NED down coordinate (m; 0 when unknown)."""
+        h = self.telemetry.home
+        d = getattr(h, "local_down_m", 0.0) if h is not None else 0.0
+        return float(d) if d is not None and math.isfinite(d) else 0.0
 
     async def start_offboard_position(self, position_ned: np.ndarray) -> None:
         """Stream a position setpoint, then switch to offboard and wait for the mode."""
@@ -349,6 +368,22 @@ class VehicleLink:
         from mavsdk.asyncio.plugins.offboard import VelocityNedYaw
         n, e, d = (float(v) for v in velocity_ned)
         await self._call(self.offboard.set_velocity_ned(VelocityNedYaw(n, e, d, yaw_deg)))
+        self.offboard_streaming = True
+
+    async def set_position_velocity_ned(self, position_ned: np.ndarray, velocity_ned: np.ndarray,
+                                        acceleration_ned: np.ndarray | None = None,
+                                        yaw_deg: float = 0.0) -> None:
+        """A trajectory setpoint: NED position (m) with velocity (m/s) and optionally acceleration
+        (m/s^2) feed-forward; PX4's position controller tracks it on board."""
+        from mavsdk.asyncio.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
+        n, e, d = (float(x) for x in position_ned)
+        vn, ve, vd = (float(x) for x in velocity_ned)
+        pos, vel = PositionNedYaw(n, e, d, yaw_deg), VelocityNedYaw(vn, ve, vd, yaw_deg)
+        if acceleration_ned is None:
+            await self._call(self.offboard.set_position_velocity_ned(pos, vel))
+        else:
+            an, ae, ad = (float(x) for x in acceleration_ned)
+            await self._call(self.offboard.set_position_velocity_acceleration_ned(pos, vel, AccelerationNed(an, ae, ad)))
         self.offboard_streaming = True
 
     async def hold(self) -> None:
