@@ -150,7 +150,8 @@ class Bus:
         while True:
             try:
                 nc = await nats.connect(
-                    [u.strip() for u in url.split(",")], name=name,  # a NATS cluster: any of its servers error_cb=on_error, disconnected_cb=on_disconnect, reconnected_cb=on_reconnect,
+                    [u.strip() for u in url.split(",")],  # a NATS cluster: any of its servers
+                    name=name, error_cb=on_error, disconnected_cb=on_disconnect, reconnected_cb=on_reconnect,
                     max_reconnect_attempts=-1, reconnect_time_wait=0.25, connect_timeout=2, allow_reconnect=True,
                     ping_interval=5, max_outstanding_pings=3, pending_size=64 * 1024 * 1024,
                 )
