@@ -209,6 +209,58 @@ def _band(lo: float | None, hi: float | None) -> str:
     return f"<= {hi:g} m" if lo is None else f"{lo:g}-{hi:g} m"
 
 
+def _add_zone_options(p: argparse.ArgumentParser, resolve: bool = False) -> None:
+    p.add_argument("--zones", action="append", metavar="FILE", default=None,
+                   help="UAS geographical zones, EUROCAE ED-269 JSON or GeoJSON (repeatable; a directory: its "
+                        ".json/.geojson files): PROHIBITED zones are infringements, REQ_AUTHORISATION and "
+                        "CONDITIONAL notices")
+    p.add_argument("--origin", default=None, metavar="LAT,LON[,ALT]",
+                   help="geodetic origin for plans that have none (--zones, --geojson)")
+    p.add_argument("--geoid-height", type=float, default=0.0, metavar="M",
+                   help="mean sea level above the WGS-84 ellipsoid at the origin, m, for zone limits in AMSL "
+                        "(default 0)")
+    if resolve:
+        p.add_argument("--zone-buffer", type=float, default=None, metavar="M",
+                       help="revised plans keep this far from prohibited zones (outline, floor and ceiling), m "
+                            "(default delta + margin)")
+
+
+def zone_setup(args: argparse.Namespace, plans: Sequence[Any]) -> tuple[Any, np.ndarray] | None:
+    """(ZoneIndex in the plans' ENU frame, plan start times as UTC epoch s) for ``--zones``, or None."""
+    if not getattr(args, "zones", None):
+        return None
+    from .zones import ZoneIndex, common_origin, load_zones, plan_starts
+
+    zones = load_zones(args.zones)
+    origin = parse_origin(args.origin)
+    if not math.isfinite(args.geoid_height):
+        raise UsageError("--geoid-height must be a finite number of metres")
+    try:
+        frame = common_origin(plans, origin)
+    except ValueError as e:
+        raise UsageError(f"--zones: {e}") from None
+    return ZoneIndex.from_zones(zones, frame, args.geoid_height), plan_starts(plans)
+
+
+def _zone_lines(infringements: list[dict[str, Any]], notices: list[dict[str, Any]], unchecked: list[str],
+                n_zones: int, seconds: float | None = None) -> list[str]:
+    """The text report of zone entries (detect, resolve)."""
+    lines = []
+    rows = [(r["plan"], r["zone"], r.get("restriction", "PROHIBITED"), f"{r['t_enter']:.2f}", f"{r['t_exit']:.2f}")
+            for r in infringements + notices]
+    if rows:
+        head = ("plan", "zone", "restriction", "t_enter_s", "t_exit_s")
+        widths = [max(len(h), *(len(r[k]) for r in rows)) for k, h in enumerate(head)]
+        lines.append("  ".join(h.ljust(w) for h, w in zip(head, widths)).rstrip())
+        lines += ["  ".join(v.ljust(w) for v, w in zip(r, widths)).rstrip() for r in rows]
+    took = f", {seconds * 1e3:.1f} ms" if seconds is not None else ""
+    lines.append(f"{_n(len(infringements), 'infringement')} of active prohibited zones, {_n(len(notices), 'notice')} "
+                 f"(authorisation or conditions); {_n(n_zones, 'zone')}{took}")
+    if unchecked:
+        lines.append(f"plans without a start time, checked against the zones that always apply only: {', '.join(unchecked)}")
+    return lines
+
+
 def altitude_limits(args: argparse.Namespace) -> tuple[float | None, float | None]:
     lo, hi = args.min_altitude, args.max_altitude
     if lo is not None and hi is not None and not lo < hi:
@@ -245,10 +297,19 @@ def cmd_detect(args: argparse.Namespace) -> int:
         where = ("--cell: " if args.cell is not None else "params.cell: ") if "cell" in str(e) else ""
         raise UsageError(f"{where}{e}") from None
     records = result.records(traffic)
+    zones = zone_setup(args, scenario.plans)
+    zone_out: dict[str, Any] = {}  # with --zones only: absent means not checked, not "none found"
+    if zones is not None:
+        from .zones import detect_zones
+
+        zd = detect_zones(traffic.points, traffic.owner, traffic.offsets, zones[1], zones[0])
+        zone_out["zone_infringements"], zone_out["zone_notices"] = zd.records(traffic)
+        zone_out["zone_unchecked_plans"] = [traffic.ids[k] for k in zd.unchecked.tolist()]
+        result.stats["zones"] = zd.stats
     if args.geojson:
         _write_conflicts_geojson(args.geojson, records, traffic, scenario.plans, geo_origin)
     if args.json:
-        print_json({"conflicts": records, "stats": result.stats})
+        print_json({"conflicts": records, **zone_out, "stats": result.stats})
         return EXIT_OK
     st = result.stats
     if mode == "continuous":
@@ -273,6 +334,10 @@ def cmd_detect(args: argparse.Namespace) -> int:
         f"{_n(st['n_points'], 'waypoint')}, mode {st['mode']}, delta {delta:g} m, tau {tau:g} s, "
         f"cell {cell_txt} m, {st['seconds'] * 1e3:.1f} ms" + (f"; wrote {args.geojson}" if args.geojson else "")
     )
+    if zones is not None:
+        for line in _zone_lines(zone_out["zone_infringements"], zone_out["zone_notices"],
+                                zone_out["zone_unchecked_plans"], st["zones"]["n_zones"], st["zones"]["seconds"]):
+            print(line)
     return EXIT_OK
 
 
@@ -350,13 +415,24 @@ def cmd_resolve(args: argparse.Namespace) -> int:
         raise UsageError(f"--cell: {e}") from None
     detector = monitoring.detect_exhaustive if mode == "exhaustive" else None
     limits = altitude_limits(args)
+    zones = zone_setup(args, scenario.plans)
+    stage = None
+    if zones is not None:
+        from .deconfliction.zones import ZoneStage
+
+        if mode != "continuous":
+            raise UsageError("--zones: resolution around zones needs the default --mode continuous")
+        buffer = delta + margin if args.zone_buffer is None else args.zone_buffer
+        if not (buffer >= 0 and math.isfinite(buffer)):
+            raise UsageError(f"--zone-buffer must be a finite number of metres >= 0, got {buffer:g}")
+        stage = ZoneStage(zones[0], zones[1], buffer, clearance=args.clearance)
     t0 = time.perf_counter()
     if args.method == "timeshift":
         res = dc.resolve_timeshift(traffic, delta + margin, tau, cell, rounds, detector)
     elif mode == "continuous":
         res = dc.resolve_continuous(
             traffic, delta, tau, cell, args.direction, rounds, margin=margin, altitude_limits=limits,
-            clearance=args.clearance,
+            clearance=args.clearance, zones=stage,
         )
     else:
         res = dc.resolve_geometric(
@@ -392,6 +468,13 @@ def cmd_resolve(args: argparse.Namespace) -> int:
         "unresolved": [u.as_dict() for u in res.unresolved],
     }
     ok = summary["remaining_conflicts"] == 0 and summary["flown_losses"] == 0
+    if zones is not None:  # the revised plans against the zones as published (not grown)
+        from .zones import detect_zones
+
+        zd = detect_zones(revised.points, revised.owner, revised.offsets, zones[1], zones[0])
+        summary["zone_infringements"], summary["zone_notices"] = zd.records(revised)
+        summary["zone_unchecked_plans"] = [revised.ids[k] for k in zd.unchecked.tolist()]
+        ok = ok and not summary["zone_infringements"]
     if args.json:
         print_json(summary)
         return EXIT_OK if ok else EXIT_FAIL
@@ -415,6 +498,11 @@ def cmd_resolve(args: argparse.Namespace) -> int:
     if mode != "continuous" and len(flown):
         print(f"  the waypoint rule left {_n(len(flown), 'loss')} of separation between the samples: "
               "the default --mode continuous removes them")
+    if zones is not None:
+        print("zones after resolution:")
+        for line in _zone_lines(summary["zone_infringements"], summary["zone_notices"],
+                                summary["zone_unchecked_plans"], zones[0].n_zones):
+            print(f"  {line}")
     for u in res.unresolved:
         where = f"{u.plan}[{u.index}]" + (f" / {u.other}[{u.other_index}]" if u.other else "")
         print(f"  unresolved: {where}: {u.reason} ({u.count} {'event' if u.count == 1 else 'events'})")
@@ -631,9 +719,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
                               conformance_distance=args.conformance_distance,
                               conformance_offset=args.conformance_offset, rate_limit=args.rate_limit,
                               rate_burst=max(int(2 * args.rate_limit), 4), read_token=read_token,
-                              max_declared_priority=args.max_declared_priority, retention=args.retention)
+                              max_declared_priority=args.max_declared_priority, retention=args.retention,
+                              zone_buffer=args.zone_buffer)
+    if args.zone_buffer is not None and not (args.zone_buffer >= 0 and math.isfinite(args.zone_buffer)):
+        raise UsageError(f"--zone-buffer must be a finite number of metres >= 0, got {args.zone_buffer:g}")
     if args.bus is not None or args.role is not None:
+        if args.zones:
+            raise UsageError("--zones: not supported with --bus yet (the cluster's monitors take no zones)")
         return _serve_role(args, config)
+    from .hub.zones import HubZones
+
+    zones = HubZones(args.zones or ())  # bad zone files: one line, exit 2, before anything starts
     journal = hubmod.Journal(args.db)
     try:  # a journal that cannot be created at start is bad input; one failing later is a fault
         journal.create()
@@ -655,7 +751,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         print(f"utm4d: warning: listening on {args.host}, not loopback: use TLS in front of it", file=sys.stderr)
 
     async def run() -> None:
-        hub = hubmod.Hub(config, tokens, journal)
+        hub = hubmod.Hub(config, tokens, journal, zones=zones)
         server = hubmod.HubServer(hub, args.host, args.port, log_level=args.log_level.lower())
         try:
             server.bind()
@@ -671,7 +767,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
                      if config.mode == "continuous" else "")
                   + f", {config.direction} pushes, "
                   f"altitude {_band(config.min_altitude, config.max_altitude)}"
-                  + ("; read API needs the read token" if read_token else ""),
+                  + ("; read API needs the read token" if read_token else "")
+                  + (f"; {_n(len(zones.zones), 'zone')} from {zones.source} (watched; PUT /zones replaces them)"
+                     if zones.zones else ""),
                   file=sys.stderr, flush=True)
 
         await server.serve_forever(started)
@@ -839,8 +937,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_monitoring_options(p)
     p.add_argument("--geojson", metavar="OUT", default=None,
                    help="also write the plans and the conflict points (distance, time) as GeoJSON (WGS-84)")
-    p.add_argument("--origin", default=None, metavar="LAT,LON[,ALT]",
-                   help="--geojson: geodetic origin for plans that have none")
+    _add_zone_options(p)
 
     p = add("resolve", cmd_resolve, "detect and resolve conflicts; write revised plans")
     _add_monitoring_options(p)
@@ -848,6 +945,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pushes allowed (default joint: along the joining line, then across the relative "
                         "motion, horizontally, vertically; horizontal/vertical: only those)")
     _add_altitude_options(p)
+    _add_zone_options(p, resolve=True)
     p.add_argument("--method", choices=["geometric", "timeshift"], default="geometric",
                    help="geometric (default); timeshift: the paper's baseline [22] (waypoint rule)")
     p.add_argument("--clearance", type=NONNEGATIVE, default=0.5, metavar="M",
@@ -858,12 +956,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output directory: OUT_DIR/<id>.yaml per plan (created; written only if all input is valid)")
 
     p = add("bench", cmd_bench, "scalability benchmark (paper section 4.1)")
-    p.add_argument("--battery", choices=["uavs", "horizon", "scale", "density"], default="uavs",
+    p.add_argument("--battery", choices=["uavs", "horizon", "scale", "density", "zones"], default="uavs",
                    help="uavs / horizon: the paper's Figs. 11-12; scale: 10^3-10^5 UAVs at the paper's density; "
-                        "density: 1x, 4x, 16x that density, which resolver leaves losses of the flown paths "
-                        "(default uavs)")
+                        "density: 1x, 4x, 16x that density, which resolver leaves losses of the flown paths; "
+                        "zones: 10^3 UAVs x 100 and 10^4 x 1000 prohibited zones (default uavs)")
     p.add_argument("--repeat", "--seeds", dest="repeat", type=_positive_int, default=None,
-                   help="seeds (runs) per point, median reported (default 20 uavs/horizon, 3 scale, 5 density)")
+                   help="seeds (runs) per point, median reported (default 20 uavs/horizon, 3 scale, 5 density/zones)")
     p.add_argument("--seed", type=int, default=0, help="first random seed (default %(default)s)")
     p.add_argument("--quick", action="store_true", help="fewer and smaller points: a smoke test of a few seconds")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout (every raw sample)")
@@ -979,6 +1077,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="non-conforming beyond this schedule offset, s (default 2 tau)")
     p.add_argument("--rate-limit", type=float, default=20.0, metavar="N",
                    help="frames/s per drone link; a flood of 2N dropped frames closes it (default 20)")
+    p.add_argument("--zones", action="append", metavar="FILE", default=None,
+                   help="UAS geographical zones, ED-269 JSON or GeoJSON (repeatable), watched: an edited file "
+                        "replaces them (so does PUT /zones); revisions keep out of active prohibited ones")
+    p.add_argument("--zone-buffer", type=float, default=None, metavar="M",
+                   help="revisions keep this far from prohibited zones, m (default delta + margin)")
     p.add_argument("--bus", default=None, metavar="nats://HOST:PORT",
                    help="run as one component of a cluster over NATS JetStream (with --role; see docs/cluster.md)")
     p.add_argument("--role", choices=["gateway", "monitor"], default=None,
@@ -1000,8 +1103,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=float, default=60.0, help="monitoring horizon, s (default 60)")
     p.add_argument("--margin", type=float, default=None, help="tracking margin, m (default 2)")
     p.add_argument("--freeze", type=float, default=None, help="freeze window, s (default 2 tau)")
-    p.add_argument("--mode", choices=["continuous", "waypoint"], default="continuous", help="as for serve")
-    p.add_argument("--direction", choices=["joint", "horizontal", "vertical"], default="joint", help="as for serve")
+    p.add_argument("--mode", choices=["continuous", "waypoint"], default="continuous", help="as for serve (default continuous)")
+    p.add_argument("--direction", choices=["joint", "horizontal", "vertical"], default="joint", help="as for serve (default joint)")
     p.add_argument("--lost-after", type=float, default=3.0, metavar="S", help="as for serve (default 3)")
     p.add_argument("--tokens", default="utm4d-tokens.yaml", help="the authority's tokens file, shared by the gateways "
                    "(default ./utm4d-tokens.yaml; add drones with `utm4d serve --tokens FILE --add-drone ID`)")

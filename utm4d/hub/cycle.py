@@ -15,8 +15,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..deconfliction import grid_detector, resolve_continuous, resolve_geometric
+from ..deconfliction.zones import ZoneStage
 from ..monitoring import detect_continuous
 from ..plans import MIN_LAST_STEP, Traffic, position_at
+from ..zones import PROHIBITED, ZoneIndex, merge_events, zone_pieces
 from .config import HubConfig
 
 _UNHEARD_PRIORITY = 2**62  # effective priority of a drone that cannot receive revisions
@@ -188,15 +190,17 @@ def splice_revision(
     kd = np.where(np.asarray(moved[lo : min(hi, m - 1) + 1], dtype=bool)[:, None],
                   np.asarray(displacement[lo : min(hi, m - 1) + 1], dtype=float), 0.0)
     t_plan_end = float(plan[-1, 3])
+    # a sample within _SAME_TIME of a plan knot is that knot (its exact time: a sample 2e-16 s
+    # before the plan's end must not leave the end knot outside D's support)
+    near = np.clip(np.searchsorted(plan[:, 3], kt), 1, plan.shape[0] - 1)
+    below, above = plan[near - 1, 3], plan[near, 3]
+    kt = np.where(np.abs(kt - below) <= _SAME_TIME, below, np.where(np.abs(kt - above) <= _SAME_TIME, above, kt))
     if moved[0]:  # nothing before it to ramp from: D starts as it is (not reached by the hub)
         kt, kd = np.r_[kt[0] - _SAME_TIME, kt], np.vstack([np.zeros(3), kd])
     if hi >= m and kt[-1] < t_plan_end - _SAME_TIME:
         kt, kd = np.r_[kt, min(kt[-1] + rejoin, t_plan_end)], np.vstack([kd, np.zeros(3)])
     extra = kt[(kt >= plan[0, 3]) & (kt <= t_plan_end)]
-    # a sample within _SAME_TIME of a plan knot is that knot: the knot keeps its exact time
-    k = np.clip(np.searchsorted(plan[:, 3], extra), 1, plan.shape[0] - 1)
-    at_knot = np.minimum(np.abs(extra - plan[k - 1, 3]), np.abs(extra - plan[k, 3])) <= _SAME_TIME
-    t_all = np.union1d(plan[:, 3], extra[~at_knot])
+    t_all = np.union1d(plan[:, 3], extra)
     keep = np.r_[True, np.diff(t_all) > _SAME_TIME]
     t_all = t_all[keep]
     base = position_at(plan, t_all)
@@ -261,6 +265,10 @@ class CycleResult:
     continuous: list[tuple[int, int, float, float]] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)  # s per stage: estimate, detect, resolve, splice
     resolved_drones: int = 0  # drones handed to the resolver (the conflicts' neighbourhood)
+    # stays in active prohibited zones (as published) predicted after this cycle's revisions:
+    # (drone, zone id, hub s of entry, hub s of exit); and those the resolver gave up on
+    zone_infringements: list[tuple[int, str, float, float]] = field(default_factory=list)
+    zone_unresolved: list[tuple[int, str, str]] = field(default_factory=list)  # (drone, zone id, reason)
 
 
 def _pair_events(traffic: Traffic, pairs: np.ndarray) -> list[PairEvent]:
@@ -297,7 +305,7 @@ def frozen_samples(traffic: Traffic, now: float, freeze: float, movable: np.ndar
     return (t <= boundary[traffic.owner] + _SAME_TIME) | ~movable[traffic.owner]
 
 
-def _resolve(traffic: Traffic, cfg: HubConfig, frozen: np.ndarray):
+def _resolve(traffic: Traffic, cfg: HubConfig, frozen: np.ndarray, zones: ZoneStage | None = None):
     """The hub's one call into the resolver (:mod:`utm4d.deconfliction`), at delta + margin.
 
     Continuous mode (the default): the chain of :func:`resolve_continuous` with the hysteresis
@@ -305,26 +313,34 @@ def _resolve(traffic: Traffic, cfg: HubConfig, frozen: np.ndarray):
     may also slow a plan down after its freeze window (the speed/time stage; spliced by
     :func:`splice_revision`); an estimate's first sample is the drone now (frozen) and its last the
     horizon, not a landing, so no end is pinned, and no plan starts later (its first sample after
-    the freeze window is frozen as the boundary).
+    the freeze window is frozen as the boundary). ``zones`` (continuous mode): the plans also kept
+    out of the active prohibited zones.
     """
     common = dict(cell=cfg.cell, direction=cfg.direction, max_iterations=cfg.max_iterations, frozen=frozen,
                   margin=cfg.margin, altitude_limits=(cfg.min_altitude, cfg.max_altitude))
     if cfg.mode == "continuous":
         return resolve_continuous(traffic, cfg.safety_distance, cfg.tau, **common, clearance=cfg.clearance_m,
-                                  trigger=cfg.trigger_m, pin_ends=False, may_start_later=False)
+                                  trigger=cfg.trigger_m, pin_ends=False, may_start_later=False, zones=zones)
     separation = cfg.safety_distance + cfg.margin
     return resolve_geometric(traffic, cfg.safety_distance, cfg.tau, **common,
                              detector=grid_detector(traffic, separation, cfg.tau, cfg.cell))
 
 
-def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) -> CycleResult:
-    """One monitoring + deconfliction cycle over the drones' estimated trajectories (pure numeric)."""
+def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
+                     zones: tuple[ZoneIndex, float] | None = None) -> CycleResult:
+    """One monitoring + deconfliction cycle over the drones' estimated trajectories (pure numeric).
+
+    ``zones``: (the UAS geographical zones in the hub frame, the UNIX time of hub t = 0). In
+    continuous mode a drone predicted inside an active prohibited zone grown by the zone buffer
+    (less the clearance: hysteresis) is revised with the others; the stays left are reported."""
     t0 = time.perf_counter()
     est = estimate_all(drones, now, cfg.horizon, cfg.tau, boundary=now + cfg.freeze_s)
     active = [k for k, e in enumerate(est) if e.shape[0] > 0]
     t_est = time.perf_counter()
     empty = CycleResult(now, 0, [], {}, {}, 0, 0, [], 0.0)
-    if len(active) < 2:
+    if zones is not None and (cfg.mode != "continuous" or not (zones[0].restriction == PROHIBITED).any()):
+        zones = None
+    if len(active) < (1 if zones is not None else 2):
         empty.duration = time.perf_counter() - t0
         empty.timings = {"estimate": t_est - t0}
         return empty
@@ -355,20 +371,25 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) ->
     shared = not all(d.owned for d in drones)
     if shared:  # only the pairs this cycle decides (the others are another monitor's)
         events = [e for e in events if decides(drones[e.a], drones[e.b])]
+    in_zone: set[int] = set()
+    if zones is not None:  # plans predicted inside a grown, active prohibited zone
+        hits = zone_pieces(traffic.points, traffic.owner, traffic.offsets, np.full(traffic.n_plans, zones[1]),
+                           _zone_stage(zones, traffic.n_plans, cfg).trigger)
+        in_zone = set(hits.plan.tolist())
     t_detect = time.perf_counter()
     result = CycleResult(now, traffic.points.shape[0], events, {}, {}, 0, 0, [], 0.0)
     t_resolve = t_detect
     final = traffic.points
-    if events:
+    if events or in_zone:
         plan_of = {k: p for p, k in enumerate(active)}
-        cluster = _neighbourhood({plan_of[e.a] for e in events} | {plan_of[e.b] for e in events}, near)
+        cluster = _neighbourhood({plan_of[e.a] for e in events} | {plan_of[e.b] for e in events} | in_zone, near)
         rows = np.concatenate([np.arange(traffic.offsets[p], traffic.offsets[p + 1]) for p in cluster])
         sub = traffic if len(cluster) == traffic.n_plans else Traffic.from_arrays(
             [traffic.ids[p] for p in cluster], traffic.priority[cluster], traffic.max_speed[cluster],
             [traffic.plan_points(p) for p in cluster])
         movable = np.array([drones[active[p]].movable and drones[active[p]].owned for p in cluster])
         frozen = frozen_samples(sub, now, cfg.freeze_s, movable)
-        res = _resolve(sub, cfg, frozen)
+        res = _resolve(sub, cfg, frozen, _zone_stage(zones, sub.n_plans, cfg) if zones is not None else None)
         t_resolve = time.perf_counter()
         moved = np.asarray(res.moved, dtype=bool) & ~frozen
         final = traffic.points.copy()
@@ -398,6 +419,13 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig) ->
             )
             result.moved_pairs[k] = {e.b if e.a == k else e.a for e in events if k in (e.a, e.b)}
         result.resolved_drones = len(cluster)
+        result.zone_unresolved = [(active[cluster[sub.ids.index(u.plan)]], u.zone, u.reason)
+                                  for u in res.unresolved if u.zone]
+    if zones is not None:  # what is left inside a zone as published, after the revisions
+        real = zones[0].select(zones[0].restriction == PROHIBITED)
+        ev = merge_events(zone_pieces(final, traffic.owner, traffic.offsets, np.full(traffic.n_plans, zones[1]), real))
+        result.zone_infringements = [(active[p], real.zones[z].id, a, b) for p, z, a, b in zip(
+            ev.plan.tolist(), ev.zone.tolist(), ev.t_enter.tolist(), ev.t_exit.tolist())]
     result.continuous = _continuous_losses(final, traffic, cfg.safety_distance, cfg.tau, active)
     if shared:
         result.continuous = [c for c in result.continuous if decides(drones[c[0]], drones[c[1]])]
@@ -419,6 +447,15 @@ def decides(a: DroneSnapshot, b: DroneSnapshot) -> bool:
     mine, other = (a, b) if a.owned else (b, a)
     rm, ro = mine.effective_rank(), other.effective_rank()
     return rm < ro or (rm == ro and mine.id < other.id)
+
+
+def _zone_stage(zones: tuple[ZoneIndex, float], n_plans: int, cfg: HubConfig) -> ZoneStage:
+    """The resolver's zone stage for plans in hub time (t = 0 at UNIX ``zones[1]``): it avoids the
+    zones grown by the zone buffer, triggered a clearance inside it; then, like pairs, slowed down
+    after the freeze window (spliced by :func:`splice_revision`)."""
+    buffer = cfg.zone_buffer_m
+    return ZoneStage(zones[0], np.full(n_plans, zones[1]), buffer, clearance=cfg.clearance_m,
+                     trigger=max(buffer - cfg.clearance_m, 0.0))
 
 
 def _closest_per_pair(
