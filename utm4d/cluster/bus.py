@@ -349,6 +349,23 @@ class Bus:
                 await asyncio.sleep(0.5)
 
 
+async def cancel_all(tasks: list[Any], what: str, timeout: float = 5.0) -> None:
+    """Cancel ``tasks`` and wait for them (bounded): cancelled again while any still runs, since a
+    cancellation can be lost (Python 3.11's ``asyncio.wait_for`` swallows one that arrives as its inner
+    call completes, and a retrying loop then runs on); logged if some outlive ``timeout`` s."""
+    pending = {t for t in tasks if t is not None and not t.done()}
+    deadline = time.monotonic() + timeout
+    while pending and time.monotonic() < deadline:
+        for t in pending:
+            t.cancel()
+        _, pending = await asyncio.wait(pending, timeout=0.5)
+    if pending:
+        log.warning("%s: %d task(s) did not stop: %s", what, len(pending), ", ".join(t.get_name() for t in pending))
+    for t in tasks:
+        if t is not None and t.done() and not t.cancelled() and t.exception() is not None:
+            log.debug("%s: task %s ended with %r", what, t.get_name(), t.exception())
+
+
 class _quiet:
     def __enter__(self) -> None:
         return None

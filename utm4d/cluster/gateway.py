@@ -30,7 +30,7 @@ from .. import messages as m
 from ..hub.auth import Grant, TokenStore
 from ..hub.state import Drone, Sample
 from ..plans import Plan
-from .bus import DRONES, EVENTS, STATS, VIEW, Bus, ClusterConfig, LinkRecord, PlanRecord, dumps, key_of, loads, tel_subject
+from .bus import DRONES, EVENTS, STATS, VIEW, Bus, ClusterConfig, cancel_all, LinkRecord, PlanRecord, dumps, key_of, loads, tel_subject
 from .shared import HISTORY_KEPT, ClusterMember, RemoteLink
 from .tiles import tile_of
 
@@ -85,11 +85,7 @@ class Gateway(ClusterMember):
                 await asyncio.wait_for(self._drain(), 3)
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self.leases.leave(), 3)
-            for t in tasks:
-                t.cancel()
-            for t in tasks:
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await t
+            await cancel_all(tasks, f"gateway {self.member}")
 
     async def _drain(self) -> None:
         while not self._jobs.empty() or not self._tel.empty():

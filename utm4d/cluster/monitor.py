@@ -36,7 +36,7 @@ from ..hub.config import SPEED_SLACK
 from ..hub.cycle import CycleResult
 from ..hub.state import ConflictBook, ConflictRecord, Drone, Sample, percentiles
 from ..plans import position_at
-from .bus import CONFLICTS, DRONES, EVENTS, META, STATS, TEL_STREAM, Bus, BusError, ClusterConfig, PlanRecord, dumps, key_of, loads, tile_subjects
+from .bus import CONFLICTS, DRONES, EVENTS, META, STATS, TEL_STREAM, Bus, BusError, ClusterConfig, cancel_all, PlanRecord, dumps, key_of, loads, tile_subjects
 from .shared import HISTORY_KEPT, ClusterMember, RemoteLink
 from .tiles import Tile, decider, dilate, effective_priority, halo_tiles, preferred_owner, reach, tile_of
 
@@ -107,23 +107,16 @@ class Monitor(ClusterMember):
                      self.member, self.bus.url, self.cluster.tile_size, self.halo, self.reach_m, len(self.known))
             yield self
         finally:
-            for t in (self._task, self._cycle):
-                if t is not None:
-                    t.cancel()
-                    with contextlib.suppress(asyncio.CancelledError, Exception):
-                        await t
+            # the cycles and the tile scans first (they change the subscriptions), the writer after its queue
+            await cancel_all([self._task, self._cycle, *tasks[4:]], f"monitor {self.member}")
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self._flush_writes(), 3)
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self.leases.leave(), 3)
-            for sub in self._subs.values():
+            for sub in list(self._subs.values()):
                 with contextlib.suppress(Exception):
-                    await sub.unsubscribe()
-            for t in tasks:
-                t.cancel()
-            for t in tasks:
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await t
+                    await asyncio.wait_for(sub.unsubscribe(), 1)
+            await cancel_all(tasks, f"monitor {self.member}")
 
     async def _flush_writes(self) -> None:
         while not self._writes.empty():
