@@ -79,7 +79,8 @@ def _pct(values: list[float]) -> dict[str, Any]:
 
 async def run_load(drones: int = 5000, gateways: int = 2, monitors: int = 2, duration: float = 60.0, rate: float = 1.0,
                    tau: float = 5.0, delta: float = 50.0, side: float = 35400.0, tile_size: float = 2000.0,
-                   block: int = 6, horizon: float = 60.0, seed: int = 0, workdir: str | Path | None = None) -> dict[str, Any]:
+                   block: int = 6, horizon: float = 60.0, seed: int = 0, workdir: str | Path | None = None,
+                   monitor_nice: int = 0) -> dict[str, Any]:
     import httpx
     import nats
 
@@ -108,6 +109,9 @@ async def run_load(drones: int = 5000, gateways: int = 2, monitors: int = 2, dur
                 await asyncio.sleep(0.1)
             info = json.loads(info_path.read_text())
             pids = {c["id"]: c["pid"] for c in info["components"]}
+            for c in info["components"]:  # on one shared machine: the drone-facing gateways first
+                if c["role"] == "monitor" and monitor_nice:
+                    os.setpriority(os.PRIO_PROCESS, c["pid"], os.getpriority(os.PRIO_PROCESS, c["pid"]) + monitor_nice)
             urls = [f"http://127.0.0.1:{port + k}" for k in range(gateways)]
             nc = await nats.connect(info["nats"])
 
@@ -191,6 +195,9 @@ async def run_load(drones: int = 5000, gateways: int = 2, monitors: int = 2, dur
                 "cpu_cores": round((cpu1[mid] - cpu0[mid]) / elapsed, 3),
             }
             cyc = [c for c in mine if c["duration_s"]]
+            stages = sorted({k for c in cyc for k in (c.get("timings_s") or {})})
+            per_monitor[mid]["stages_ms_p50"] = {k: round(1000.0 * float(np.median(
+                [c["timings_s"][k] for c in cyc if k in (c.get("timings_s") or {})])), 1) for k in stages}
             per_monitor[mid]["compute_ms_per_1000_in_view"] = round(
                 float(np.median([1000.0 * c["duration_s"] / max(c["in_view"], 1) * 1000 for c in cyc])), 2) if cyc else None
         gw = {}
@@ -208,7 +215,7 @@ async def run_load(drones: int = 5000, gateways: int = 2, monitors: int = 2, dur
         nats_cores = (cpu1["nats"] - cpu0["nats"]) / elapsed
         res = {
             "drones": drones, "gateways": gateways, "monitors": monitors, "side_m": side, "tile_size_m": tile_size,
-            "block": block, "rate_hz": rate, "tau_s": tau, "safety_distance_m": delta, "horizon_s": horizon,
+            "block": block, "monitor_nice": monitor_nice, "rate_hz": rate, "tau_s": tau, "safety_distance_m": delta, "horizon_s": horizon,
             "duration_s": round(elapsed, 2),
             "registration_s": round(registration_s, 1), "registrations_per_s": round(drones / registration_s, 1),
             "monitors_in_window": per_monitor, "gateways_in_window": gw,
@@ -238,6 +245,30 @@ async def run_load(drones: int = 5000, gateways: int = 2, monitors: int = 2, dur
         return res
 
 
+def tile_sweep(tile_size: float = 2000.0, tau: float = 5.0, delta: float = 50.0, horizon: float = 60.0,
+               per_tile: tuple[int, ...] = (4, 16, 64), sides: tuple[int, ...] = (4, 8, 16), seed: int = 0,
+               repeat: int = 3) -> dict[str, Any]:
+    """A monitor's cycle (the hub's ``monitoring_cycle``: estimate, detect, resolve; no sockets) on an
+    area of ``side`` x ``side`` tiles holding ``per_tile`` drones each (4 per 2 km tile is the paper's
+    4 UAVs/km^2): median seconds over ``repeat`` cycles a tau apart, per cycle, per tile and per drone."""
+    from ..loadtest import cycle_only
+
+    rows = []
+    for k in sides:
+        for d in per_tile:
+            n = k * k * d
+            res = cycle_only(n, k * tile_size, tau, delta, horizon, seed, repeat)
+            sec = float(np.median([c["seconds"] for c in res["cycles"]]))
+            stages = {st: round(float(np.median([c["stages_s"][st] for c in res["cycles"]])) * 1000.0, 1)
+                      for st in res["cycles"][0]["stages_s"]}
+            rows.append({"tiles": k * k, "drones_per_tile": d, "drones": n,
+                         "density_per_km2": round(d / (tile_size / 1000.0) ** 2, 2), "cycle_s": round(sec, 4),
+                         "ms_per_tile": round(1000.0 * sec / (k * k), 3), "us_per_drone": round(1e6 * sec / n, 1),
+                         "conflicting_pairs": int(np.median([c["conflicting_pairs"] for c in res["cycles"]])),
+                         "stages_ms": stages})
+    return {"tile_size_m": tile_size, "tau_s": tau, "safety_distance_m": delta, "horizon_s": horizon, "rows": rows}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m utm4d.cluster.load", description=__doc__.split("\n\n")[0])
     ap.add_argument("--drones", type=int, default=5000)
@@ -253,14 +284,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--horizon", type=float, default=60.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workdir", default=None, help="keep the cluster's data and logs here (default: a temporary directory)")
+    ap.add_argument("--monitor-nice", type=int, default=0, metavar="N",
+                    help="run the monitors N nice levels below the rest (one shared machine: the gateways first)")
+    ap.add_argument("--tile-sweep", action="store_true",
+                    help="no cluster: time a monitor's cycle on 4x4, 8x8, 16x16 tiles at 4, 16, 64 drones per tile")
     args = ap.parse_args(argv)
+    if args.tile_sweep:
+        print(json.dumps(tile_sweep(args.tile_size, args.tau, args.delta, args.horizon, seed=args.seed), indent=2))
+        return 0
     for name in ("drones", "gateways", "monitors", "duration", "rate", "tau", "delta", "side", "tile_size", "block"):
         if not getattr(args, name) > 0:
             print(f"utm4d.cluster.load: --{name.replace('_', '-')}: must be positive", file=sys.stderr)
             return 2
     res = asyncio.run(run_load(args.drones, args.gateways, args.monitors, args.duration, args.rate, args.tau,
                                args.delta, args.side, args.tile_size, args.block, args.horizon, args.seed,
-                               args.workdir))
+                               args.workdir, args.monitor_nice))
     print(json.dumps(res, indent=2))
     return 0 if all(t["met"] for t in res["targets"].values()) else 1
 
