@@ -18,6 +18,14 @@ streams, measures ``--duration`` s and prints one JSON object:
 - ``targets``: every cycle on time, nothing lost, latency p99 to the monitors <= 0.5 s. Exit 1 if one is missed.
 
 The paper's density (4 UAVs/km^2) at 5000 drones is a 35.4 km square (``--side 35400``).
+``--monitor-nice N`` runs the monitors N nice levels below the rest: on one shared machine the
+drone-facing gateways come first, as they would on nodes of their own.
+
+``python -m utm4d.cluster.load --tile-sweep`` starts no cluster: it times a monitor's cycle (the hub's
+``monitoring_cycle`` on the same plans, no sockets) on 4x4, 8x8 and 16x16 tiles at 4, 16 and 64
+drones per tile; ``--ownership SIDE [--block B]`` how the rendezvous owners share out SIDE x SIDE
+tiles over 35 to 100 monitors (tiles owned and in view, mean and busiest): the inputs of the
+scaling model in docs/cluster.md.
 """
 
 from __future__ import annotations
@@ -40,6 +48,7 @@ import numpy as np
 
 from ..loadtest import SimLink, _cpu_seconds, make_plans
 from .launcher import free_port
+from .tiles import Tile
 
 REGISTER_BATCH = 250  # links registering at once
 
@@ -269,6 +278,31 @@ def tile_sweep(tile_size: float = 2000.0, tau: float = 5.0, delta: float = 50.0,
     return {"tile_size_m": tile_size, "tau_s": tau, "safety_distance_m": delta, "horizon_s": horizon, "rows": rows}
 
 
+def ownership(side_tiles: int = 79, block: int = 6, monitors: tuple[int, ...] = (35, 50, 70, 100),
+              halo: int = 1) -> dict[str, Any]:
+    """How the rendezvous owners (:func:`utm4d.cluster.tiles.preferred_owner`) share out a square of
+    ``side_tiles`` x ``side_tiles`` tiles in ``block`` x ``block`` blocks over M monitors: tiles owned
+    and tiles in view (owned plus ``halo`` rings) per monitor, mean and max. Uniform traffic makes
+    drones proportional to tiles (79 x 79 tiles of 2 km at 4 UAVs/km^2: 100 000 drones)."""
+    from .tiles import dilate, preferred_owner
+
+    tiles = [(i, j) for i in range(side_tiles) for j in range(side_tiles)]
+    rows = []
+    for n in monitors:
+        members = [f"m{k}" for k in range(n)]
+        owned: dict[str, set[Tile]] = {mb: set() for mb in members}
+        for t in tiles:
+            owned[preferred_owner(t, members, block)].add(t)  # type: ignore[index]
+        inside = set(tiles)
+        view = {mb: len(dilate(o, halo) & inside) if o else 0 for mb, o in owned.items()}
+        own = {mb: len(o) for mb, o in owned.items()}
+        rows.append({"monitors": n, "owned_mean": round(len(tiles) / n, 1), "owned_max": max(own.values()),
+                     "in_view_mean": round(float(np.mean(list(view.values()))), 1), "in_view_max": max(view.values()),
+                     "halo_factor_mean": round(float(np.mean(list(view.values()))) / (len(tiles) / n), 2),
+                     "idle_monitors": sum(1 for v in own.values() if v == 0)})
+    return {"side_tiles": side_tiles, "block": block, "halo_rings": halo, "rows": rows}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m utm4d.cluster.load", description=__doc__.split("\n\n")[0])
     ap.add_argument("--drones", type=int, default=5000)
@@ -288,7 +322,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="run the monitors N nice levels below the rest (one shared machine: the gateways first)")
     ap.add_argument("--tile-sweep", action="store_true",
                     help="no cluster: time a monitor's cycle on 4x4, 8x8, 16x16 tiles at 4, 16, 64 drones per tile")
+    ap.add_argument("--ownership", type=int, default=0, metavar="SIDE",
+                    help="no cluster: how SIDE x SIDE tiles (in --block blocks) share out over 35, 50, 70, 100 monitors")
     args = ap.parse_args(argv)
+    if args.ownership:
+        print(json.dumps(ownership(args.ownership, args.block), indent=2))
+        return 0
     if args.tile_sweep:
         print(json.dumps(tile_sweep(args.tile_size, args.tau, args.delta, args.horizon, seed=args.seed), indent=2))
         return 0
