@@ -36,14 +36,15 @@ from utm4d.mock_vehicle import DEFAULT_HOME, plan_home  # noqa: E402
 from utm4d.plans import load_plans  # noqa: E402
 
 
-def fly_once(build: str, plan_file: Path, follower: str, out: Path) -> dict:
+def fly_once(build: str, plan_file: Path, follower: str, out: Path, options: list[str] = ()) -> dict:
     plan = load_plans([plan_file]).plans[0]
     with tempfile.TemporaryDirectory(prefix="utm4d-px4-flight-") as tmp:
         inst = _start(build, plan_home(plan, DEFAULT_HOME), Path(tmp))
         try:
             r = subprocess.run([sys.executable, "-m", "utm4d.cli", "fly", str(plan_file), "--connect", inst.url,
                                 "--follower", follower, "--json", "--log", str(out.with_suffix(".csv")),
-                                "--connect-timeout", "60", "--log-level", "warning"],
+                                "--connect-timeout", "60", "--log-level", "warning",
+                                *(a for o in options for a in ("--follower-option", o))],
                                cwd=ROOT, capture_output=True, text=True, timeout=400,
                                env={**os.environ, "PYTHONPATH": str(ROOT)})
         finally:
@@ -114,6 +115,8 @@ def main(argv=None) -> int:
     ap.add_argument("--flights", type=int, default=3, help="flights per plan and follower (default 3)")
     ap.add_argument("--jobs", type=int, default=2, help="flights at once (default 2)")
     ap.add_argument("--out", type=Path, default=Path("out/px4"))
+    ap.add_argument("--follower-option", action="append", default=[], metavar="NAME=VALUE",
+                    help="passed to every `utm4d fly` (one --out folder per setting)")
     ap.add_argument("--report", action="store_true", help="print the tables from OUT's flights")
     ap.add_argument("--plans-dir", type=Path, default=ROOT / "flightplans", help="where --report finds the plans")
     args = ap.parse_args(argv)
@@ -124,7 +127,7 @@ def main(argv=None) -> int:
         px4sitl.usable_build(args.build)
         jobs = [(p, f, k) for k in range(args.flights) for p in args.plans for f in args.followers]
         with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
-            futs = {pool.submit(fly_once, args.build, p, f, args.out / f"{p.stem}_{f}_{k}"): (p, f, k)
+            futs = {pool.submit(fly_once, args.build, p, f, args.out / f"{p.stem}_{f}_{k}", args.follower_option): (p, f, k)
                     for p, f, k in jobs if not (args.out / f"{p.stem}_{f}_{k}.json").exists()}
             for fut in concurrent.futures.as_completed(futs):
                 p, f, k = futs[fut]

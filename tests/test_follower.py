@@ -1,5 +1,7 @@
 """Followers: the carrot speed law, caps, end behaviour, plan swaps, the factory."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -96,6 +98,55 @@ def test_factory_rejects_unknown_and_bad_values():
         make_follower("carrot", STRAIGHT, 4.0, lookahead=0)
     with pytest.raises(ValueError):
         make_follower("carrot", STRAIGHT, 0.0)
+
+
+def test_follower_options_by_name():
+    from utm4d.follower import parse_follower_options
+
+    assert parse_follower_options("trajectory", ["drag=0.5", "k_pos=2"]) == {"drag": 0.5, "k_pos": 2.0}
+    assert parse_follower_options("carrot", None) == {}
+    assert make_follower("trajectory", STRAIGHT, 4.0, **parse_follower_options("trajectory", ["lead=0.2"])).lead == 0.2
+    with pytest.raises(ValueError, match="trajectory has no option 'pos_gain'"):  # a pair, not a number
+        parse_follower_options("trajectory", ["pos_gain=1"])
+
+
+def _drift_fit(f, d, t_end, t_step=None, d_after=None):
+    """Feed ``f`` a vehicle exactly on its smoothed reference whose velocity *estimate* is off by
+    ``d`` (ENU m/s; from ``t_step`` on ``d_after``): returns times and the fitted drift."""
+    ts, fits = [], []
+    t = -f.prestart
+    while t < t_end:
+        p, v, _ = f.reference(t)
+        dd = d if t_step is None or t < t_step else d_after
+        f.command(t, p, v + dd)
+        ts.append(t)
+        fits.append(f._drift.copy())
+        t += 0.05
+    return np.array(ts), np.array(fits)
+
+
+def test_trajectory_drift_fit_follows_a_change_within_half_a_second():
+    """The drift estimate (v - dp/dt, what PX4's velocity loop adds to the position's motion) is
+    fitted over 0.5 s: a step of the drift is in the estimate 0.5 s later (a 2 s fit, the default
+    until issue 12c, had a quarter of it)."""
+    f = make_follower("trajectory", STRAIGHT, 4.0)
+    t, fit = _drift_fit(f, np.zeros(3), 12.0, t_step=10.0, d_after=np.array([0.0, 0.2, -0.1]))
+    k = np.searchsorted(t, 10.55)
+    assert fit[k] == pytest.approx([0.0, 0.2, -0.1], abs=0.02)
+    assert np.abs(fit[t < 9.95]).max() < 0.01  # (the smoothed reference's own slight inconsistency)
+
+
+def test_trajectory_drift_fit_runs_through_corners_and_a_paused_fit_holds():
+    """The fit runs in corners by default (the drift is what it is there too); with ``drift_gate``
+    it pauses while the reference accelerates and holds its estimate (until issue 12c a pause of
+    more than 0.5 s was taken for a link loss and reset it to 0 at every corner)."""
+    corner = np.array([[0, 0, 10, 0], [30, 0, 10, 10], [30, 30, 10, 20]], dtype=float)  # 90 deg at 10 s
+    d = np.array([0.15, -0.1, 0.05])
+    for gate, tol in ((math.inf, 0.02), (0.5, 0.04)):  # (the reset: 0.15; the rectangle rule: 0.07)
+        f = make_follower("trajectory", corner, 4.0, drift_gate=gate)
+        t, fit = _drift_fit(f, d, 20.0)
+        err = np.abs(fit[t >= 0.0] - d).max()
+        assert err < tol, (gate, err)
 
 
 def _fly_and_swap(name, new_wp, t_swap=15.0):

@@ -473,6 +473,12 @@ def cmd_track(args: argparse.Namespace) -> int:
         raise UsageError(f"--rate: must be positive, got {args.rate:g}")
     if not args.wind >= 0 or not args.noise >= 0:
         raise UsageError("--wind and --noise must be >= 0")
+    from .follower import parse_follower_options
+
+    try:
+        options = parse_follower_options(args.follower, args.follower_option)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     plans = load([args.plan]).plans
     if len(plans) != 1:
         raise UsageError(f"{args.plan}: holds {len(plans)} plans; track flies one plan file")
@@ -495,7 +501,7 @@ def cmd_track(args: argparse.Namespace) -> int:
             bar.set(min(t - t0, t1 - t0))
 
         log = tracking.simulate(plan.waypoints, plan.max_speed, args.follower, lookahead=args.lookahead,
-                                rate_hz=args.rate, wind_mps=args.wind, noise_m=args.noise,
+                                **options, rate_hz=args.rate, wind_mps=args.wind, noise_m=args.noise,
                                 vehicle=args.vehicle, seed=args.seed, smooth=args.smooth, on_step=on_step)
         bar.set_description(f"track {plan.id}: errors")
         m = tracking.metrics(log, plan.waypoints, smooth=args.smooth)
@@ -825,6 +831,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--follower", choices=FOLLOWERS, default=DEFAULT_FOLLOWER,
                    help=f"trajectory follower (default {DEFAULT_FOLLOWER})")
     p.add_argument("--lookahead", type=POSITIVE_M, default=None, help="look-ahead distance, m (default 1.5)")
+    p.add_argument("--follower-option", action="append", default=None, metavar="NAME=VALUE",
+                   help="a numeric option of the follower (repeatable; e.g. drag=0.5 for trajectory on "
+                        "another airframe; the class docstrings in utm4d/follower.py list them)")
     p.add_argument("--rate", type=POSITIVE, default=20.0, help="follower rate, Hz (default 20)")
     p.add_argument("--wind", type=NONNEGATIVE, default=0.0, help="mean wind with gusts, m/s (default 0)")
     p.add_argument("--noise", type=NONNEGATIVE, default=0.0, help="GNSS position noise std, m (default 0)")
@@ -864,6 +873,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--follower", choices=FOLLOWERS, default=DEFAULT_FOLLOWER,
                    help=f"trajectory follower (default {DEFAULT_FOLLOWER})")
     p.add_argument("--lookahead", type=POSITIVE_M, default=None, help="look-ahead distance, m (default 1.5)")
+    p.add_argument("--follower-option", action="append", default=None, metavar="NAME=VALUE",
+                   help="a numeric option of the follower (repeatable; e.g. drag=0.5 for trajectory on "
+                        "another airframe; the class docstrings in utm4d/follower.py list them)")
     p.add_argument("--connect-timeout", type=POSITIVE_S, default=30.0,
                    help="s to wait for a healthy, armable vehicle (default 30; then exit 3)")
     p.add_argument("--log", metavar="CSV", default=None, help="write t,x,y,z,vx,vy,vz,cmd_vx,cmd_vy,cmd_vz")

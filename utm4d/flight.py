@@ -32,7 +32,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .follower import DEFAULT_FOLLOWER, make_follower
+from .follower import DEFAULT_FOLLOWER, make_follower, parse_follower_options
 from .tracking import SETTLE_TIME, FlightLog, metrics
 from .vehicle_link import DEFAULT_CONNECT, LinkLost, VehicleError, VehicleLink, VehicleTimeout
 
@@ -294,6 +294,8 @@ class _Flight:
         meta = {"follower": self.follower_name, "rate_hz": self.rate_hz, "vehicle": "mavsdk",
                 "max_speed": self.plan.max_speed,
                 "lookahead": getattr(self.follower, "lookahead", self.lookahead)}
+        if self.follower_options:
+            meta["follower_options"] = dict(self.follower_options)
         if not self.rows:
             z = np.empty((0, 3))
             return FlightLog(np.empty(0), z, z.copy(), z.copy(), meta)
@@ -431,6 +433,7 @@ def cli_fly(args: Any, plan: Any) -> int:
         raise ValueError(f"--lookahead: must be positive, got {args.lookahead:g}")
     if not args.connect_timeout > 0:
         raise ValueError(f"--connect-timeout: must be positive, got {args.connect_timeout:g}")
+    options = parse_follower_options(args.follower, getattr(args, "follower_option", None))
     token = getattr(args, "token", None) or os.environ.get("UTM4D_TOKEN")
     if args.hub is not None:
         from .hub_client import drone_link_url
@@ -470,7 +473,8 @@ def cli_fly(args: Any, plan: Any) -> int:
                 if args.hub is None:
                     return await fly(plan, args.connect, follower=args.follower, lookahead=args.lookahead,
                                      start_at=start, connect_timeout_s=args.connect_timeout, stop=stop,
-                                     on_sample=status.on_sample, on_event=status.on_event)
+                                     on_sample=status.on_sample, on_event=status.on_event,
+                                     follower_options=options)
                 from .hub_client import flight_link
 
                 # no take-off before the hub has cleared (accepted) the plan: NoClearance otherwise
@@ -482,7 +486,7 @@ def cli_fly(args: Any, plan: Any) -> int:
                     return await fly(plan, args.connect, follower=args.follower, lookahead=args.lookahead,
                                      start_at=start, connect_timeout_s=args.connect_timeout, stop=stop,
                                      plan_updates=hooks["plan_updates"], on_sample=on_sample,
-                                     on_event=status.on_event)
+                                     on_event=status.on_event, follower_options=options)
         finally:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)

@@ -655,8 +655,10 @@ class TrajectoryFollower(_CurveFollower):
       only errors under ``int_zone`` m, bounded ``int_limit`` m): PX4's P-only loop on its drifting
       estimate otherwise settles off the setpoint;
     * velocity feed-forward: the exact derivative of that average, plus the velocity estimate's
-      drift d = v - dp/dt fitted over ``drift_window`` s (paused while the reference accelerates:
-      then PX4's heading error makes the estimate move sideways, not a drift to learn);
+      drift d = v - dp/dt fitted over the last ``drift_window`` s (0.5 s: on real PX4's logs the
+      fit's error against the drift then is half a 2 s fit's, which lags the drift by 1 s; the
+      fit runs in corners too, ``drift_gate`` m/s^2 pauses it while the reference accelerates
+      more than that: off by default, pausing doubled the fit's error in corners);
     * acceleration feed-forward: the average's derivative plus ``drag`` (1/s) x the velocity
       feed-forward (PX4's velocity integrator otherwise creeps to the drag over seconds; 1/s is
       SIH_KDV / SIH_MASS of PX4's SIH quadrotor, another airframe needs its own).
@@ -681,7 +683,8 @@ class TrajectoryFollower(_CurveFollower):
                  drag: float = 1.0, k_int: float = 0.3, int_limit: float = 1.5,
                  pos_gain: tuple[float, float] = (0.95, 1.0), acceleration: bool = True,
                  rate_hz: float = 20.0, samples: int = 9, k_pos: float = 1.0, int_zone: float = 0.5,
-                 drift_window: float = 2.0, drift_limit: float = 0.5, start_acc: float = 1.5, **kw):
+                 drift_window: float = 0.5, drift_limit: float = 0.5, drift_gate: float = math.inf,
+                 start_acc: float = 1.5, **kw):
         super().__init__(waypoints, max_speed, lookahead, **kw)
         self.lead = float(lead)  # s
         self.window = float(window)  # s
@@ -695,7 +698,9 @@ class TrajectoryFollower(_CurveFollower):
         self._x_hist: deque = deque()
         self._vsum = np.zeros(3)
         self._drift = np.zeros(3)  # m/s, the last drift estimate
-        self.drift_gate = 0.5  # m/s^2: reference accelerations above this pause the drift fit
+        self._drift_t: float | None = None  # s, plan time of the last drift update
+        self._v_prev: np.ndarray | None = None  # ENU m/s, the velocity of the last drift update
+        self.drift_gate = float(drift_gate)  # m/s^2: reference accelerations above this pause the drift fit (inf: never)
         self.start_acc = float(start_acc)  # m/s^2, the flying start's run-up (0: start from rest)
         self._start = self._flying_start()
         self.pos_gain = np.array([pos_gain[0], pos_gain[0], pos_gain[1]], dtype=float)  # 1/s
@@ -781,15 +786,20 @@ class TrajectoryFollower(_CurveFollower):
         the *position* move at the scheduled speed. Zero until a window of samples is in."""
         if self.drift_window <= 0:
             return np.zeros(3)
-        if self._x_hist:
-            t_last, _ = self._x_hist[-1]
-            if t - t_last > 0.5:  # a gap (link loss): start over
-                self._x_hist.clear()
-                self._vsum[:] = 0.0
-                self._drift = np.zeros(3)
-        self._vsum += v * dt
-        if quiet:  # (while the reference accelerates, PX4's estimate drifts sideways with its
-            self._x_hist.append((t, p - self._vsum))  # heading error: not a drift to learn)
+        # a gap between calls (a link loss): start over. Measured from the previous *call*, not the
+        # last kept sample: a paused fit (drift_gate) holds its estimate through a corner
+        if self._drift_t is not None and t - self._drift_t > 0.5:
+            self._x_hist.clear()
+            self._vsum[:] = 0.0
+            self._drift = np.zeros(3)
+            self._v_prev = None
+        self._drift_t = t
+        # trapezoidal: the rectangle rule's a*dt/2 offset (0.08 m/s in a 3 m/s^2 corner at 20 Hz) was
+        # fitted as a drift toward the acceleration
+        self._vsum += (v if self._v_prev is None else 0.5 * (v + self._v_prev)) * dt
+        self._v_prev = v.copy()
+        if quiet:  # (drift_gate: not while the reference accelerates)
+            self._x_hist.append((t, p - self._vsum))
         while self._x_hist and self._x_hist[0][0] < t - self.drift_window:
             self._x_hist.popleft()
         if len(self._x_hist) < 5 or self._x_hist[-1][0] - self._x_hist[0][0] < 0.5 * self.drift_window:
@@ -843,6 +853,35 @@ class TrajectoryFollower(_CurveFollower):
 _CLASSES = {"carrot": CarrotFollower, "feedforward": FeedforwardFollower, "constant": ConstantSpeedFollower,
             "predictive": PredictiveFollower, "trajectory": TrajectoryFollower}
 _TAKES_RATE = (FeedforwardFollower, PredictiveFollower, TrajectoryFollower)
+
+
+def parse_follower_options(name: str, items: list[str] | None) -> dict[str, float]:
+    """``NAME=VALUE`` texts (``--follower-option``) as keyword arguments of follower ``name``: its
+    numeric options only (e.g. ``drag=0.5`` for another airframe), ValueError naming the text."""
+    import inspect
+
+    cls = _CLASSES.get(name)
+    if cls is None:
+        raise ValueError(f"unknown follower {name!r} (choose from {', '.join(FOLLOWERS)})")
+    known = {k for c in (cls, _CurveFollower) for k, p in inspect.signature(c.__init__).parameters.items()
+             if p.kind is p.KEYWORD_ONLY and type(p.default) in (int, float)} - {"rate_hz", "spacing"}
+    out: dict[str, float] = {}
+    for item in items or []:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--follower-option {item!r}: expected NAME=VALUE")
+        if key not in known:
+            opts = ", ".join(sorted(known))
+            raise ValueError(f"--follower-option {item!r}: {name} has no option {key!r} (options: {opts})")
+        try:
+            value = float(text)
+        except ValueError:
+            raise ValueError(f"--follower-option {item!r}: expected a number after '='") from None
+        if not math.isfinite(value):
+            raise ValueError(f"--follower-option {item!r}: expected a finite number")
+        out[key] = value
+    return out
 
 
 def make_follower(name: str, waypoints: np.ndarray, max_speed: float, lookahead: float | None = None,
