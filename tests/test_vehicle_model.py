@@ -10,7 +10,7 @@ from utm4d.vehicle_model import (PX4Params, VehicleModel, response_lag, step_met
                                  step_response)
 
 QUIET = replace(PX4Params(), DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0, HOLD_DRIFT_XY=0.0, HOLD_DRIFT_Z=0.0,
-                EKF_VEL_BIAS_XY=0.0, EKF_VEL_BIAS_Z=0.0)
+                EKF_VEL_BIAS_E=0.0, EKF_VEL_BIAS_N=0.0, EKF_VEL_BIAS_Z=0.0)
 
 
 def test_defaults_are_px4_defaults():

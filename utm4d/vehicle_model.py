@@ -22,7 +22,9 @@ PX4's, :data:`utm4d.calibration.SITL_FIGURES`, ``tests/test_vehicle_model.py`` a
 EKF's velocity-estimate drift from its position estimate's rate (``sitl/ulog_estimate.py`` on
 PX4's .ulg: the EKF_VEL_BIAS_* terms; PX4's velocity loop tracks that estimate, so the drone's
 position drifts), and whole flights of every follower (``sitl/px4_flights.py``: the in-flight
-disturbance DRIFT_ACC_XY, the faster offboard vertical channel). Offboard velocity setpoints reach
+disturbance DRIFT_ACC_XY, the faster offboard vertical channel; issue 12c: the drift is twice as
+large east as north on PX4 SITL, whichever way the drone flies, and with it DRIFT_ACC_XY 0.35 ->
+0.15 m/s^2: the model within 0.7-1.5x of every follower but ``predictive`` on the flights). Offboard velocity setpoints reach
 PX4's velocity controller without the MPC_ACC_HOR_MAX / MPC_JERK_MAX shaping of its auto modes
 (PX4-Autopilot #27612, #18033); a trajectory setpoint (position + velocity) is stale by the
 link's latency only (SETPOINT_LATENCY), the rest of the dead time being PX4's response. The plain
@@ -84,7 +86,7 @@ class PX4Params:
     EST_DELAY_Z: float = 0.1  # s, same, vertical
     ARW_GAIN_XY: float = 2.0  # -, tracking anti-windup: the integrator sees the error minus
     ARW_GAIN_Z: float = 1.0  # -   (ARW_GAIN / P) * the acceleration cut by the acc/jerk limits
-    DRIFT_ACC_XY: float = 0.35  # m/s^2, std of the random disturbance acceleration (turbulence,
+    DRIFT_ACC_XY: float = 0.15  # m/s^2, std of the random disturbance acceleration (turbulence,
     DRIFT_ACC_Z: float = 0.2  # m/s^2   unmodelled aerodynamics), horizontal / vertical
     DRIFT_TC: float = 4.0  # s, correlation time of that disturbance
     HOLD_DRIFT_XY: float = 0.25  # m, std of the slow wander of the held point while under position
@@ -95,8 +97,10 @@ class PX4Params:
     GUST_TC: float = 2.0  # s, gust correlation time
     GNSS_TC: float = 1.0  # s, correlation time of the (EKF-smoothed) GNSS position error
     GNSS_VEL_RATIO: float = 0.2  # 1/s, velocity-noise std per metre of position-noise std
-    EKF_VEL_BIAS_XY: float = 0.2  # m/s, std of the EKF velocity estimate's drift from the position
-    EKF_VEL_BIAS_Z: float = 0.13  # m/s   estimate's rate (PX4 SITL: v - dp/dt over 1 s, 0.14-0.26)
+    EKF_VEL_BIAS_E: float = 0.3  # m/s, std of the EKF velocity estimate's drift from the position
+    EKF_VEL_BIAS_N: float = 0.15  # m/s  estimate's rate, east / north / up (PX4 SITL, v - dp/dt over
+    EKF_VEL_BIAS_Z: float = 0.13  # m/s  1 s: east 0.22-0.29 whichever way it flies, north 0.12-0.17,
+    #                                    up 0.11-0.19; issue 12c: isotropic 0.2 before)
     EKF_VEL_BIAS_TC: float = 3.5  # s, its correlation time (PX4 SITL: 3.4-4.4 s)
 
 
@@ -307,7 +311,7 @@ class VehicleModel:
         else:
             vb = self._vbias
             if not ground:
-                for i, std in ((0, par.EKF_VEL_BIAS_XY), (1, par.EKF_VEL_BIAS_XY), (2, par.EKF_VEL_BIAS_Z)):
+                for i, std in ((0, par.EKF_VEL_BIAS_E), (1, par.EKF_VEL_BIAS_N), (2, par.EKF_VEL_BIAS_Z)):
                     vb[i] = a_vb * vb[i] + b_vb * std * nz[15 + i]
             a_ff = (cmd_xy[3][0], cmd_xy[3][1], 0.0) if cmd_xy[3] is not None else (0.0, 0.0, 0.0)
             if cmd_z[3] is not None:
@@ -435,7 +439,7 @@ def step_response(axis: str, amplitude: float, duration: float, params: PX4Param
     par = params or PX4Params()
     if not drift:
         par = replace(par, DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0, HOLD_DRIFT_XY=0.0, HOLD_DRIFT_Z=0.0,
-                      EKF_VEL_BIAS_XY=0.0, EKF_VEL_BIAS_Z=0.0)
+                      EKF_VEL_BIAS_E=0.0, EKF_VEL_BIAS_N=0.0, EKF_VEL_BIAS_Z=0.0)
     m = VehicleModel(par, position=(0.0, 0.0, altitude), seed=seed, wind_mps=wind_mps)
     m.advance(2.0)  # settle in hover
     t0 = m.time
@@ -475,7 +479,7 @@ def response_lag(axis: str, duration: float = 60.0, params: PX4Params | None = N
     0.7 m/s vertically), like what a trajectory follower sends; hover disturbances off."""
     idx = {"x": 0, "y": 1, "z": 2}[axis]
     par = replace(params or PX4Params(), DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0, HOLD_DRIFT_XY=0.0,
-                  HOLD_DRIFT_Z=0.0, EKF_VEL_BIAS_XY=0.0, EKF_VEL_BIAS_Z=0.0)
+                  HOLD_DRIFT_Z=0.0, EKF_VEL_BIAS_E=0.0, EKF_VEL_BIAS_N=0.0, EKF_VEL_BIAS_Z=0.0)
     rng = np.random.default_rng(seed)
     m = VehicleModel(par, position=(0.0, 0.0, 100.0), seed=seed)
     n = int(round(duration / dt))
