@@ -9,8 +9,9 @@ The drift d = v - dp/dt (v the velocity estimate, p the position estimate): "mea
 centred slope of x = p - integral(v dt) over 1 s; each fit (the follower's, replayed on the log's
 telemetry, for each window and gate) against it, from t0 to the plan's end, split into the parts
 where the follower's reference accelerates more than 0.5 m/s^2 (corners, speed changes) or not:
-the median absolute error per axis (ENU x / y / z, m/s). The plan of each log is found from its
-name (PLAN_FOLLOWER_N.csv) in flightplans/ or sitl/heldout/.
+the median absolute error per axis (ENU x / y / z, m/s). First, per plan, the measured drift's
+std per axis (what the vehicle model's EKF_VEL_BIAS_E / _N / _Z stand for). The plan of each log
+is found from its name (PLAN_FOLLOWER_N.csv) in flightplans/ or sitl/heldout/.
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ def main(argv=None) -> int:
                     help="drift_gate values, m/s^2 (inf: the fit never pauses)")
     args = ap.parse_args(argv)
     errs: dict[tuple[float, float], tuple[list, list]] = {(w, g): ([], []) for w in args.windows for g in args.gates}
+    spread: dict[str, list] = {}
     for csv in args.logs:
         plan = plan_of(csv)
         d = np.genfromtxt(csv, delimiter=",", names=True)
@@ -64,6 +66,7 @@ def main(argv=None) -> int:
         v = np.c_[d["vx"], d["vy"], d["vz"]]
         truth = measured_drift(t, p, v)
         inside = (t >= 0) & (t <= plan.waypoints[-1, 3]) & np.isfinite(truth).all(axis=1)
+        spread.setdefault(plan.id, []).append(truth[inside].std(axis=0))
         for (w, g), (quiet, acc) in errs.items():
             f = TrajectoryFollower(plan.waypoints, plan.max_speed, drift_window=w, drift_gate=g)
             fit, a_ref = np.empty_like(p), np.empty(len(t))
@@ -74,7 +77,10 @@ def main(argv=None) -> int:
             hi = inside & (a_ref > 0.5)
             quiet.append(fit[inside & ~hi] - truth[inside & ~hi])
             acc.append(fit[hi] - truth[hi])
-    print(f"{len(args.logs)} logs; median |fit - drift| (m/s, x / y / z)")
+    print("| plan | logs | drift std east / north / up (m/s) |\n|---|---|---|")
+    for plan_id, rows in sorted(spread.items()):
+        print(f"| {plan_id} | {len(rows)} | {' / '.join(f'{x:.3f}' for x in np.mean(rows, axis=0))} |")
+    print(f"\n{len(args.logs)} logs; median |fit - drift| (m/s, x / y / z)")
     print("| window (s) | gate (m/s^2) | reference steady | reference accelerating |")
     print("|---|---|---|---|")
     for (w, g), (quiet, acc) in errs.items():

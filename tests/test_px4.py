@@ -146,7 +146,7 @@ FOLLOWER_BOUNDS = {  # follower -> (space mean m, time mean s, finish tolerance 
     "carrot": (0.45, 0.3, 1.0),
     "feedforward": (0.45, 0.3, 1.0),
     "predictive": (0.45, 0.3, 1.0),
-    "trajectory": (0.1, 0.1, 1.0),
+    "trajectory": (0.09, 0.1, 1.0),
     "constant": (0.45, None, None),
 }
 
