@@ -267,6 +267,17 @@ def test_splice_revision_moves_only_the_span_and_keeps_the_plan_elsewhere():
     assert splice_revision(plan, times, disp, np.zeros(times.size, bool), 1.0).tolist() == plan.tolist()
 
 
+def test_splice_moves_a_last_sample_one_ulp_before_the_plan_end():
+    """The property test below found it in a full run: the estimate's last sample 1 ulp before the
+    plan's last knot is that knot, and its displacement is the revised end (it was dropped: 0)."""
+    plan = np.array([[0.0, 0, 0, 0.0], [0.0, 0, 0, 1.4757716444482731]])
+    times = np.array([0.0, 1.0, 1.475771644448273])
+    disp = np.array([[0.0, 0, 0], [0, 0, 0], [0, 0, 1.0]])
+    out = splice_revision(plan, times, disp, np.array([False, False, True]), rejoin=1.0)
+    np.testing.assert_allclose(position_at(out, times[2:]), [[0, 0, 1.0]], atol=1e-9)
+    assert out[-1, 3] == plan[-1, 3]
+
+
 @settings(max_examples=300, deadline=None, derandomize=True)
 @given(data=st.data())
 def test_splice_keeps_the_freeze_window_and_the_unmoved_corners_exactly(data):

@@ -188,6 +188,11 @@ def splice_revision(
     kd = np.where(np.asarray(moved[lo : min(hi, m - 1) + 1], dtype=bool)[:, None],
                   np.asarray(displacement[lo : min(hi, m - 1) + 1], dtype=float), 0.0)
     t_plan_end = float(plan[-1, 3])
+    # a sample within _SAME_TIME of a plan knot is that knot, here too: a sample 1 ulp before the
+    # plan's end otherwise left the end knot "right" of D's support (D = 0 there, not its move)
+    j = np.clip(np.searchsorted(plan[:, 3], kt), 1, plan.shape[0] - 1)
+    near = np.where(np.abs(kt - plan[j - 1, 3]) <= np.abs(kt - plan[j, 3]), j - 1, j)
+    kt = np.where(np.abs(kt - plan[near, 3]) <= _SAME_TIME, plan[near, 3], kt)
     if moved[0]:  # nothing before it to ramp from: D starts as it is (not reached by the hub)
         kt, kd = np.r_[kt[0] - _SAME_TIME, kt], np.vstack([np.zeros(3), kd])
     if hi >= m and kt[-1] < t_plan_end - _SAME_TIME:
