@@ -656,9 +656,10 @@ class TrajectoryFollower(_CurveFollower):
       estimate otherwise settles off the setpoint;
     * velocity feed-forward: the exact derivative of that average, plus the velocity estimate's
       drift d = v - dp/dt fitted over the last ``drift_window`` s (0.5 s: on real PX4's logs the
-      fit's error against the drift then is half a 2 s fit's, which lags the drift by 1 s; the
-      fit runs in corners too, ``drift_gate`` m/s^2 pauses it while the reference accelerates
-      more than that: off by default, pausing doubled the fit's error in corners);
+      fit's error against the drift is then about 0.6x a 2 s fit's, which lags the drift by 1 s;
+      ``sitl/drift_fit.py``). The fit runs in corners too: ``drift_gate`` m/s^2 pauses it while
+      the reference accelerates more than that, off by default (pausing made the fit's error in
+      corners 1.6-1.8x larger);
     * acceleration feed-forward: the average's derivative plus ``drag`` (1/s) x the velocity
       feed-forward (PX4's velocity integrator otherwise creeps to the drag over seconds; 1/s is
       SIH_KDV / SIH_MASS of PX4's SIH quadrotor, another airframe needs its own).
