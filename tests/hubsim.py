@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import subprocess
 import time
+from contextlib import asynccontextmanager
 
 import numpy as np
 
@@ -21,6 +22,19 @@ PRIORITY = {"hi": 1, "lo": 0, "x": 1}  # what the authority grants (the tokens f
 def authority(tokens: dict[str, str] = TOKENS) -> TokenStore:
     """The tests' tokens file in memory: each drone's token and the priority the authority grants."""
     return TokenStore(tokens={k: Authority(v, priority=PRIORITY.get(k)) for k, v in tokens.items()})
+
+
+@asynccontextmanager
+async def accepted_pair(hi_url: str, lo_url: str, hi_plan: Plan, lo_plan: Plan, lead_s: float = 1.5, **lo_options):
+    """Drones "hi" and "lo" (the tests' tokens) linked to the hub URLs given, one plan epoch
+    ``lead_s`` s ahead, both accepted: yields (hi client, lo client, hi SimDrone, lo SimDrone)."""
+    epoch = time.time() + lead_s
+    hi = HubClient(hi_url, hi_plan, TOKENS["hi"], epoch=epoch)
+    lo = HubClient(lo_url, lo_plan, TOKENS["lo"], epoch=epoch, **lo_options)
+    async with hi, lo:
+        await hi.wait_accepted(10)
+        await lo.wait_accepted(10)
+        yield hi, lo, SimDrone(hi), SimDrone(lo)
 
 
 class FakeConn:

@@ -11,14 +11,14 @@ import httpx
 import numpy as np
 import pytest
 
-from utm4d.cluster.bus import CONFLICTS, DRONES, PlanRecord, key_of
+from utm4d.cluster.bus import DRONES, PlanRecord, key_of
 from utm4d.cluster.tiles import preferred_owner, tile_of
 from utm4d.hub import HubConfig
 from utm4d.hub_client import HubClient
-from utm4d.plans import Plan, plan_from_dict, position_at
+from utm4d.plans import Plan, plan_from_dict
 
 from clustersim import InProcessCluster, NatsServer, cluster_config, until
-from hubsim import TOKENS, SimDrone, authority, flown_min_distance
+from hubsim import TOKENS, accepted_pair, authority, flown_min_distance
 
 DELTA, TAU, MARGIN = 4.0, 0.5, 0.5
 TILE = 40.0
@@ -80,13 +80,7 @@ async def test_cross_border_conflict_is_decided_once_by_one_monitor(nats):
     hi_plan, lo_plan = crossing(oy)
     cfg = cluster_config(hub_config(), tile_size=TILE, max_speed=MAX_SPEED)
     async with InProcessCluster(nats.url, cfg, authority()) as cl:
-        epoch = time.time() + 1.5
-        hi = HubClient(cl.urls[0], hi_plan, TOKENS["hi"], epoch=epoch)
-        lo = HubClient(cl.urls[1], lo_plan, TOKENS["lo"], epoch=epoch)
-        async with hi, lo:
-            await hi.wait_accepted(10)
-            await lo.wait_accepted(10)
-            a, b = SimDrone(hi), SimDrone(lo)
+        async with accepted_pair(cl.urls[0], cl.urls[1], hi_plan, lo_plan) as (hi, lo, a, b):
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(a.fly(9.3))
                 tg.create_task(b.fly(9.3))
@@ -125,19 +119,13 @@ async def test_drones_crossing_many_tiles_stay_monitored(nats):
     lo_plan = plan_from_dict({"id": "lo", "priority": 0, "max_speed": 7.5, "waypoints": wp.tolist()})
     path = {tile_of(float(x), 3.0, TILE) for x in np.linspace(-70, 45, 50)}
     async with InProcessCluster(nats.url, cfg, authority()) as cl:
-        epoch = time.time() + 1.5
-        a_c = HubClient(cl.urls[0], hi, TOKENS["hi"], epoch=epoch)
-        b_c = HubClient(cl.urls[1], lo_plan, TOKENS["lo"], epoch=epoch)
-        async with a_c, b_c:
-            await a_c.wait_accepted(10)
-            await b_c.wait_accepted(10)
-            a, b = SimDrone(a_c), SimDrone(b_c)
+        async with accepted_pair(cl.urls[0], cl.urls[1], hi, lo_plan) as (a_c, b_c, a, b):
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(a.fly(duration + 0.3))
                 tg.create_task(b.fly(duration + 0.3))
             holders = {t: mon.member for mon in cl.monitors for t in mon.leases.mine() if t in path}
     first = b_c.revisions.get_nowait()
-    assert first.received_at - epoch > 12.0 - HORIZON  # not before the meeting came into the horizon
+    assert first.received_at - a_c.epoch > 12.0 - HORIZON  # not before the meeting came into the horizon
     assert a_c.revision == 0 and b_c.revision >= 1
     assert len(path) >= 3 and len(set(holders.values())) == 2, holders  # the path ran through both monitors' tiles
     assert flown_min_distance(a, b) >= DELTA
@@ -150,14 +138,9 @@ async def test_a_drone_reconnects_to_another_gateway_and_keeps_its_revision(nats
     hi_plan, lo_plan = crossing(oy, duration=12.0)
     cfg = cluster_config(hub_config(), tile_size=TILE, max_speed=MAX_SPEED)
     async with InProcessCluster(nats.url, cfg, authority()) as cl:
-        epoch = time.time() + 1.5
-        hi = HubClient(cl.urls[1], hi_plan, TOKENS["hi"], epoch=epoch)
-        lo = HubClient(",".join(cl.urls), lo_plan, TOKENS["lo"], epoch=epoch, backoff=(0.2, 1.0))
-        async with hi, lo:
-            await hi.wait_accepted(10)
-            await lo.wait_accepted(10)
+        async with accepted_pair(cl.urls[1], ",".join(cl.urls), hi_plan, lo_plan,
+                                 backoff=(0.2, 1.0)) as (hi, lo, a, b):
             assert lo.url.endswith(f":{cl.servers[0].port}/ws/drone")
-            a, b = SimDrone(hi), SimDrone(lo)
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(a.fly(12.3))
                 tg.create_task(b.fly(12.3))
@@ -189,13 +172,7 @@ async def test_nats_restart_loses_no_plan_or_revision(nats, tmp_path):
     hi_plan, lo_plan = crossing(oy, duration=16.0)
     cfg = cluster_config(hub_config(), tile_size=TILE, max_speed=MAX_SPEED)
     async with InProcessCluster(nats.url, cfg, authority()) as cl:
-        epoch = time.time() + 1.5
-        hi = HubClient(cl.urls[0], hi_plan, TOKENS["hi"], epoch=epoch)
-        lo = HubClient(cl.urls[1], lo_plan, TOKENS["lo"], epoch=epoch)
-        async with hi, lo:
-            await hi.wait_accepted(10)
-            await lo.wait_accepted(10)
-            a, b = SimDrone(hi), SimDrone(lo)
+        async with accepted_pair(cl.urls[0], cl.urls[1], hi_plan, lo_plan) as (hi, lo, a, b):
             async with asyncio.TaskGroup() as tg:
                 fa = tg.create_task(a.fly(16.3))
                 fb = tg.create_task(b.fly(16.3))

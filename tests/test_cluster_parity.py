@@ -16,11 +16,11 @@ from websockets.asyncio.client import connect
 
 from utm4d import messages as m
 from utm4d.hub import Hub, HubServer, Journal
-from utm4d.hub_client import HubClient, drone_link_url
+from utm4d.hub_client import drone_link_url
 from utm4d.plans import Plan
 
-from clustersim import InProcessCluster, NatsServer, cluster_config, until
-from hubsim import TOKENS, SimDrone, authority, flown_min_distance
+from clustersim import InProcessCluster, NatsServer, cluster_config
+from hubsim import TOKENS, accepted_pair, authority, flown_min_distance
 from test_cluster import DELTA, MAX_SPEED, TILE, crossing, hub_config, line, split_offset
 from test_hub import closed, raw_register
 
@@ -117,14 +117,8 @@ async def test_telemetry_only_for_self_and_bad_input_survived(deployment):
 
 async def test_conflict_revises_only_the_lower_priority_drone(deployment):
     hi_plan, lo_plan = crossing(split_offset())
-    epoch = time.time() + 1.5
-    hi = HubClient(deployment.url(0), hi_plan, TOKENS["hi"], epoch=epoch)
-    lo = HubClient(deployment.url(1), lo_plan, TOKENS["lo"], epoch=epoch)
-    original = lo.plan.waypoints.copy()
-    async with hi, lo:
-        await hi.wait_accepted(10)
-        await lo.wait_accepted(10)
-        a, b = SimDrone(hi), SimDrone(lo)
+    original = lo_plan.waypoints.copy()
+    async with accepted_pair(deployment.url(0), deployment.url(1), hi_plan, lo_plan) as (hi, lo, a, b):
         async with asyncio.TaskGroup() as tg:
             tg.create_task(a.fly(9.3))
             tg.create_task(b.fly(9.3))
