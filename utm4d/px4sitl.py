@@ -20,6 +20,7 @@ from __future__ import annotations
 import errno
 import fcntl
 import hashlib
+import logging
 import os
 import shutil
 import signal
@@ -39,6 +40,10 @@ SIH_AIRFRAME = "10040"  # sihsim_quadx
 STARTUP_OK = "Startup script returned successfully"
 STARTUP_FAILED = "Startup script returned with return value"
 ARMABLE_AFTER_S = 4.0  # s after start: "heading estimate not stable" before (measured ~3.5-4 s)
+CAP_SYS_NICE = 23  # Linux capability bit: may set real-time scheduling (SCHED_FIFO)
+
+_log = logging.getLogger("utm4d.px4sitl")
+_warned_not_realtime = False
 
 
 class Px4Error(RuntimeError):
@@ -82,6 +87,23 @@ def usable_build(folder: str | os.PathLike) -> Path:
     except OSError:  # another process made it first
         shutil.rmtree(tmp, ignore_errors=True)
     return shadow
+
+
+def realtime_capable() -> bool:
+    """Whether a PX4 started from this process can run its threads real-time.
+
+    PX4 SITL asks for SCHED_FIFO (priority up to 99) for its simulator, estimator and controller
+    threads; it gets it only with CAP_SYS_NICE (root on a normal machine, not in a container that
+    drops it). Without it they share the CPU like any process, and a machine busy with other work
+    starves the SIH simulator: "No valid data from Baro 0", then PX4's failsafe (seen on CI)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("CapEff:"):
+                    return bool(int(line.split()[1], 16) >> CAP_SYS_NICE & 1)
+    except OSError:
+        pass
+    return False
 
 
 def _lock_dir() -> Path:
@@ -220,7 +242,12 @@ def start(build: str | os.PathLike, *, home: tuple[float, float, float] = (37.41
     8 MB per 30 s of flight, in ``run_dir/log``; off by default). ``run_root``: where the working
     folder ``instN`` is made (default: a new temporary folder, removed by :meth:`Px4Instance.stop`).
     Each start begins from PX4's default parameters."""
+    global _warned_not_realtime
     folder = usable_build(build)
+    if not _warned_not_realtime and not realtime_capable():
+        _warned_not_realtime = True
+        _log.warning("PX4 runs without real-time priority here (no CAP_SYS_NICE): other work on this "
+                    "machine can starve its simulator and trip PX4's failsafe")
     n, fd = claim_instance(instance)
     temp_root = None
     try:
