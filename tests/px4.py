@@ -8,12 +8,6 @@ but cannot run fails those tests (a broken PX4 must not pass as skipped).
 Each test takes its own instance numbers (``utm4d.px4sitl.claim_instance``: one lock file per N, so
 parallel pytest-xdist workers never collide; a worker waits for a free N while all ten are taken)
 and every instance it started is stopped by its PID at teardown.
-
-PX4 SITL is real-time software: where it cannot get real-time priority (no CAP_SYS_NICE, as on a
-CI runner in a container) the other pytest-xdist workers' CPU-bound tests starve its simulator
-(PX4's failsafe, "No valid data from Baro 0"). The fixture then lowers the CPU priority of the
-*other* workers (nice 10, which an unprivileged process may do to its own processes), so the
-autopilot, started from this worker at its normal priority, comes first.
 """
 
 from __future__ import annotations
@@ -29,63 +23,18 @@ from utm4d import px4sitl
 
 ENV = "UTM4D_PX4_SITL"
 WAIT_FOR_INSTANCE_S = 300.0  # s a test waits for a free instance number (others' flights end)
-OTHER_WORKERS_NICE = 10  # nice of the other xdist workers while PX4 cannot run real-time
 
 
 def px4_build() -> Path:
-    """The usable build folder named by ``UTM4D_PX4_SITL``; skips (unset) or fails (unusable).
-    Where PX4 cannot run real-time, the other xdist workers are made to yield the CPU first."""
+    """The usable build folder named by ``UTM4D_PX4_SITL``; skips (unset) or fails (unusable)."""
     folder = os.environ.get(ENV)
     if not folder:
         pytest.skip(f"real PX4 SITL: set {ENV} to a PX4 SITL build folder (bin/px4, etc/), "
                     "e.g. ../shared/px4-sitl")
     try:
-        build = px4sitl.usable_build(folder)
+        return px4sitl.usable_build(folder)
     except px4sitl.Px4Error as e:
         pytest.fail(f"{ENV}={folder}: {e}")
-    if not px4sitl.realtime_capable():
-        other_workers_yield()
-    return build
-
-
-def _process_tree() -> dict[int, list[int]]:
-    """ppid -> child pids of every process on the machine (from /proc)."""
-    tree: dict[int, list[int]] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat") as f:
-                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
-            except (OSError, ValueError, IndexError):
-                continue
-            tree.setdefault(ppid, []).append(int(entry))
-    return tree
-
-
-def other_workers_yield(nice: int = OTHER_WORKERS_NICE) -> int:
-    """Raise to ``nice`` the nice value of every thread of the other pytest-xdist workers and of
-    their descendants (the processes under this worker's parent, the xdist controller, other than
-    this worker). Returns how many threads were changed; 0 outside xdist."""
-    if not os.environ.get("PYTEST_XDIST_WORKER"):
-        return 0
-    me, tree = os.getpid(), _process_tree()
-    todo = [p for p in tree.get(os.getppid(), []) if p != me]
-    changed = 0
-    while todo:
-        pid = todo.pop()
-        todo.extend(tree.get(pid, []))
-        try:
-            tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
-        except OSError:
-            continue
-        for tid in tids:
-            try:
-                if os.getpriority(os.PRIO_PROCESS, tid) < nice:  # per thread on Linux
-                    os.setpriority(os.PRIO_PROCESS, tid, nice)
-                    changed += 1
-            except OSError:
-                pass
-    return changed
 
 
 def start_waiting(build: Path, **kw) -> px4sitl.Px4Instance:

@@ -275,16 +275,20 @@ class VehicleLink:
         """Wait until ``predicate()`` holds (re-checked on every telemetry update). On timeout:
         :class:`VehicleError` "``what`` not seen within ..." if ``what`` is given, else
         ``asyncio.TimeoutError``."""
-        async def loop_until():
-            while not predicate():
-                self._changed.clear()
-                try:
-                    await asyncio.wait_for(self._changed.wait(), 0.25)
-                except asyncio.TimeoutError:
-                    pass
+        # Not asyncio.wait_for in the loop: Python 3.11's loses a cancellation that arrives as its
+        # inner future completes (telemetry sets _changed 10-50 times a second), and this loop then
+        # never ends: a cancelled flight hung its owner's teardown (seen on real PX4 in CI).
+        # asyncio.wait and asyncio.timeout always let the cancellation through.
         try:
-            await asyncio.wait_for(loop_until(), timeout_s)
-        except asyncio.TimeoutError:
+            async with asyncio.timeout(timeout_s):
+                while not predicate():
+                    self._changed.clear()
+                    changed = asyncio.ensure_future(self._changed.wait())
+                    try:
+                        await asyncio.wait({changed}, timeout=0.25)
+                    finally:
+                        changed.cancel()
+        except TimeoutError:
             if what is None:
                 raise
             raise VehicleError(f"{self.name}: {what} not seen within {timeout_s:g} s") from None
