@@ -9,7 +9,8 @@ with the offline model (``utm4d track``): the README's real-PX4 figures are made
 Each flight: a fresh PX4 instance at the plan's home (``utm4d.px4sitl``), ``utm4d fly PLAN --json
 --log`` on it, the instance stopped; ``--jobs`` flights at once (default 2: the machine has 2
 cores; PX4 SIH runs in lockstep, so a loaded machine slows its clock rather than its physics).
-Results: OUT/<plan>_<follower>_<n>.json (``fly --json``) and .csv (the flown log). ``--report``:
+Results: OUT/<plan>_<follower>_<n>.json (``fly --json``) and .csv (the flown log), with ``--ulg``
+also PX4's own .ulg. ``--report``:
 per plan and follower the mean over the flights with the spread (min-max), the model's figure
 (``utm4d track``, median of seeds 0-2) and the ratio model / real PX4.
 """
@@ -20,6 +21,7 @@ import argparse
 import concurrent.futures
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -36,10 +38,11 @@ from utm4d.mock_vehicle import DEFAULT_HOME, plan_home  # noqa: E402
 from utm4d.plans import load_plans  # noqa: E402
 
 
-def fly_once(build: str, plan_file: Path, follower: str, out: Path, options: list[str] = ()) -> dict:
+def fly_once(build: str, plan_file: Path, follower: str, out: Path, options: list[str] = (),
+             ulg: bool = False) -> dict:
     plan = load_plans([plan_file]).plans[0]
     with tempfile.TemporaryDirectory(prefix="utm4d-px4-flight-") as tmp:
-        inst = _start(build, plan_home(plan, DEFAULT_HOME), Path(tmp))
+        inst = _start(build, plan_home(plan, DEFAULT_HOME), Path(tmp), logger=ulg)
         try:
             r = subprocess.run([sys.executable, "-m", "utm4d.cli", "fly", str(plan_file), "--connect", inst.url,
                                 "--follower", follower, "--json", "--log", str(out.with_suffix(".csv")),
@@ -49,6 +52,9 @@ def fly_once(build: str, plan_file: Path, follower: str, out: Path, options: lis
                                env={**os.environ, "PYTHONPATH": str(ROOT)})
         finally:
             inst.stop()
+            logs = inst.ulogs() if ulg else []
+            if logs:  # PX4's own log (estimate and SIH truth), kept as OUT/<flight>.ulg
+                shutil.copyfile(logs[-1], out.with_suffix(".ulg"))
     if r.returncode != 0 or not r.stdout.strip():
         raise RuntimeError(f"{out.name}: fly exited {r.returncode}: {r.stderr[-500:]}")
     doc = json.loads(r.stdout)
@@ -56,13 +62,13 @@ def fly_once(build: str, plan_file: Path, follower: str, out: Path, options: lis
     return doc
 
 
-def _start(build: str, home, run_root: Path):
+def _start(build: str, home, run_root: Path, logger: bool = False):
     import time
 
     deadline = time.monotonic() + 600
     while True:
         try:
-            return px4sitl.start(build, home=home, run_root=run_root)
+            return px4sitl.start(build, home=home, run_root=run_root, logger=logger)
         except px4sitl.Px4Error as e:
             if "all in use" not in str(e) or time.monotonic() > deadline:
                 raise
@@ -117,6 +123,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("out/px4"))
     ap.add_argument("--follower-option", action="append", default=[], metavar="NAME=VALUE",
                     help="passed to every `utm4d fly` (one --out folder per setting)")
+    ap.add_argument("--ulg", action="store_true",
+                    help="PX4's .ulg logger on, each flight's log kept as OUT/<plan>_<follower>_<n>.ulg "
+                         "(~8 MB per 30 s; for sitl/ulog_estimate.py, sitl/accel_error.py)")
     ap.add_argument("--report", action="store_true", help="print the tables from OUT's flights")
     ap.add_argument("--plans-dir", type=Path, default=ROOT / "flightplans", help="where --report finds the plans")
     args = ap.parse_args(argv)
@@ -127,7 +136,8 @@ def main(argv=None) -> int:
         px4sitl.usable_build(args.build)
         jobs = [(p, f, k) for k in range(args.flights) for p in args.plans for f in args.followers]
         with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
-            futs = {pool.submit(fly_once, args.build, p, f, args.out / f"{p.stem}_{f}_{k}", args.follower_option): (p, f, k)
+            futs = {pool.submit(fly_once, args.build, p, f, args.out / f"{p.stem}_{f}_{k}", args.follower_option,
+                               args.ulg): (p, f, k)
                     for p, f, k in jobs if not (args.out / f"{p.stem}_{f}_{k}.json").exists()}
             for fut in concurrent.futures.as_completed(futs):
                 p, f, k = futs[fut]

@@ -1,0 +1,87 @@
+#!/usr/bin/env python3
+"""The README's model-vs-real-PX4 table, its model side recomputed with today's model: for every
+row of the table (plan, follower, the real-PX4 space / time means measured), the model's figures
+(``utm4d track``'s simulate, median of seeds 0-2, as ``sitl/px4_flights.py --report``) and the
+ratios model / real, with how many of the figures are within 0.7-1.5x.
+
+    python sitl/model_table.py [--readme README.md] [--param NAME=VALUE ...] [--only-readme]
+
+``--param``: a ``utm4d.vehicle_model.PX4Params`` field set for the model (to try a value before
+it is the default). ``--only-readme``: count the README's own ratio column, no simulation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from utm4d.plans import load_plans  # noqa: E402
+from utm4d.tracking import metrics, simulate  # noqa: E402
+from utm4d.vehicle_model import PX4Params  # noqa: E402
+
+ROW = re.compile(r"^\| (\w+) \| (\w+) \| (\d+) \| ([\d.]+) \([^)]*\) \| ([\d.]+) \([^)]*\) \| [\d.]+ \| "
+                 r"([\d.]+) / ([\d.]+) \| ([\d.]+) / ([\d.]+) \|$")
+LO, HI = 0.7, 1.5
+
+
+def readme_rows(readme: Path) -> list[tuple]:
+    """(plan, follower, px4 space m, px4 time s, readme model space, time, ratio space, time)."""
+    return [(m[1], m[2], *(float(m[i]) for i in range(4, 10)))
+            for m in map(ROW.match, readme.read_text().splitlines()) if m]
+
+
+def plan_file(plan: str) -> Path:
+    for d in (ROOT / "flightplans", ROOT / "sitl" / "heldout"):
+        if (d / f"{plan}.yaml").is_file():
+            return d / f"{plan}.yaml"
+    raise SystemExit(f"no plan {plan}.yaml")
+
+
+def model(plan: str, follower: str, params: PX4Params, seeds=(0, 1, 2)) -> tuple[float, float]:
+    p = load_plans([plan_file(plan)]).plans[0]
+    rows = [(m["space_error"]["mean"], m["time_error"]["mean"])
+            for m in (metrics(simulate(p.waypoints, p.max_speed, follower, seed=s, params=params), p.waypoints)
+                      for s in seeds)]
+    s, t = np.median(np.array(rows), axis=0)
+    return float(s), float(t)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--readme", type=Path, default=ROOT / "README.md")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE")
+    ap.add_argument("--only-readme", action="store_true")
+    ap.add_argument("--followers", nargs="*", default=None, help="only these rows (default all)")
+    args = ap.parse_args(argv)
+    params = replace(PX4Params(), **{k: float(v) for k, v in (p.split("=", 1) for p in args.param)})
+    rows = readme_rows(args.readme)
+    if args.followers:
+        rows = [r for r in rows if r[1] in args.followers]
+    print("| plan | follower | PX4 space / time | model space / time | model / real | README ratio |")
+    print("|---|---|---|---|---|---|")
+    n_in = n_readme = 0
+    for plan, fol, s_px4, t_px4, _, _, rs, rt in rows:
+        if args.only_readme:
+            ms, mt = s_px4 * rs, t_px4 * rt
+        else:
+            ms, mt = model(plan, fol, params)
+        qs, qt = ms / s_px4, mt / t_px4
+        n_in += (LO <= round(qs, 2) <= HI) + (LO <= round(qt, 2) <= HI)
+        n_readme += (LO <= rs <= HI) + (LO <= rt <= HI)
+        flag = "" if LO <= round(qs, 2) <= HI and LO <= round(qt, 2) <= HI else " *"
+        print(f"| {plan} | {fol} | {s_px4:.3f} / {t_px4:.3f} | {ms:.3f} / {mt:.3f} | {qs:.2f} / {qt:.2f}{flag} "
+              f"| {rs:.2f} / {rt:.2f} |", flush=True)
+    print(f"\n{n_in} of {2 * len(rows)} figures within {LO}-{HI}x (README's column: {n_readme})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
