@@ -341,7 +341,9 @@ def test_readme_command_examples_run(tmp_path, capsys, monkeypatch, section, exp
     for argv, comment in cmds:
         rc, out, err = run(argv, capsys)
         assert rc == (1 if "exit 1" in comment else 0), (argv, rc, err)  # the README says which exit 1
-        assert "error" not in err, (argv, err)
+        # an error line or log record, not the word in a progress line ("errors: 84.8/85 s", shown
+        # when the command runs long, as on a loaded machine)
+        assert not re.search(r"\berror\b", err, re.IGNORECASE), (argv, err)
 
 
 # ---------------------------------------------------------------------------------------------
