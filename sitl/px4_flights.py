@@ -8,7 +8,8 @@ with the offline model (``utm4d track``): the README's real-PX4 figures are made
 
 Each flight: a fresh PX4 instance at the plan's home (``utm4d.px4sitl``), ``utm4d fly PLAN --json
 --log`` on it, the instance stopped; ``--jobs`` flights at once (default 2: the machine has 2
-cores; PX4 SIH runs in lockstep, so a loaded machine slows its clock rather than its physics).
+cores; PX4 SIH runs in real time, not in lockstep: a loaded machine, or one where PX4 gets no
+real-time priority, starves its simulator and spoils the flight rather than slowing it).
 Results: OUT/<plan>_<follower>_<n>.json (``fly --json``) and .csv (the flown log), with ``--ulg``
 also PX4's own .ulg. ``--report``:
 per plan and follower the mean over the flights with the spread (min-max), the model's figure

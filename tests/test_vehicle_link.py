@@ -18,7 +18,7 @@ async def test_a_cancelled_wait_for_ends_even_while_telemetry_streams():
         def both():
             link._changed.set()
             w.cancel()
-        for k in range(delay_steps % 5):
+        for _ in range(delay_steps % 5):
             loop.call_soon(link._changed.set)
         loop.call_soon(both)
         done, _ = await asyncio.wait({w}, timeout=1.0)
