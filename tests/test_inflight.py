@@ -1,8 +1,8 @@
 """The paper's in-flight tests (section 4.2, Fig. 14-16) end to end: ``utm4d.demo`` / ``utm4d demo``.
 
-Slow part: the three scenarios run at once in one event loop (separate hubs, ports, vehicles:
-8 mocked PX4s over real MAVLink/UDP, 8 MAVSDK flights, 3 hubs over real WebSockets), in real
-time (~80 s in all). Every distance asserted is computed here from the flown logs (the
+Slow part: the three scenarios at once, each in a process of its own (separate hubs, ports,
+vehicles: 8 mocked PX4s over real MAVLink/UDP, 8 MAVSDK flights, 3 hubs over real WebSockets), in
+real time (~85 s in all). Every distance asserted is computed here from the flown logs (the
 vehicles' reported positions, one plan clock). Fast part: the result table, the JSON, the plots and
 the CLI wiring on a synthetic result, and the packaged plans.
 """
@@ -10,7 +10,9 @@ the CLI wiring on a synthetic result, and the packaged plans.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import json
+import multiprocessing
 from pathlib import Path
 
 import numpy as np
@@ -181,18 +183,26 @@ def test_cli_demo_vehicle_not_found_is_one_line(monkeypatch, capsys):
 # ------------------------------------------------------------------------------------ slow
 
 
+def fly_scenario(n: int) -> tuple[demo.DemoResult, list[str]]:
+    """One scenario in this (child) process: its result and its event lines."""
+    lines: list[str] = []
+    result = asyncio.run(demo.run_demo(demo.DemoConfig(scenario=n), lambda e: lines.append(f"scenario {n} {e.line()}")))
+    return result, lines
+
+
 @pytest.fixture(scope="module")
 def flown(tmp_path_factory):
-    """The three scenarios at once (one event loop); results by scenario number, plots written."""
-    lines: list[str] = []
-    results = asyncio.run(demo.run_many([demo.DemoConfig(scenario=n) for n in (1, 2, 3)],
-                                        lambda n, e: lines.append(f"scenario {n} {e.line()}")))
+    """The three scenarios at once, each in a process of its own (one event loop with all 8
+    vehicles, flights and 3 hubs needs a whole core: on a loaded 2-core machine it fell behind);
+    results by scenario number, plots written."""
+    with concurrent.futures.ProcessPoolExecutor(3, mp_context=multiprocessing.get_context("spawn")) as pool:
+        flights = list(pool.map(fly_scenario, (1, 2, 3)))
     out = tmp_path_factory.mktemp("inflight")
-    for r in results:
+    for r, _ in flights:
         r.plot_files = demo.write_plots(r, out)
         print(demo.format_result(r))
-    print("\n".join(lines))
-    return {r.scenario: r for r in results}
+    print("\n".join(line for _, lines in flights for line in lines))
+    return {r.scenario: r for r, _ in flights}
 
 
 def _check_common(r: demo.DemoResult, ids: tuple[str, ...]) -> dict[str, demo.DroneReport]:
@@ -222,6 +232,7 @@ def _assert_on_schedule_and_separated(r: demo.DemoResult, drones: dict[str, demo
             assert dist >= DELTA, (a, b, dist, at)
 
 
+@pytest.mark.heavy
 @pytest.mark.slow
 def test_scenario_1_two_drones_only_the_lower_priority_one_is_revised(flown):
     r = flown[1]
@@ -237,6 +248,7 @@ def test_scenario_1_two_drones_only_the_lower_priority_one_is_revised(flown):
     _assert_on_schedule_and_separated(r, drones)
 
 
+@pytest.mark.heavy
 @pytest.mark.slow
 def test_scenario_2_three_drones_same_resolution_on_schedule_separated(flown):
     r = flown[2]
@@ -249,6 +261,7 @@ def test_scenario_2_three_drones_same_resolution_on_schedule_separated(flown):
     _assert_on_schedule_and_separated(r, drones)
 
 
+@pytest.mark.heavy
 @pytest.mark.slow
 def test_scenario_2_no_new_conflict_with_uav2(flown):
     """The paper: "the same resolution, and no new conflict with UAV 2" (uav0's revised plan passes
@@ -260,6 +273,7 @@ def test_scenario_2_no_new_conflict_with_uav2(flown):
     assert {d.id: d.revisions for d in r.drones}["uav2"] == 0
 
 
+@pytest.mark.heavy
 @pytest.mark.slow
 def test_scenario_3_constant_speed_runs_late_and_loses_separation_to_uav2(flown):
     r = flown[3]

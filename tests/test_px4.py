@@ -50,26 +50,6 @@ def home_of(plan: Plan) -> tuple[float, float, float]:
 # ------------------------------------------------------------------------------ fly on real PX4
 
 
-def test_fly_cli_arms_takes_off_flies_offboard_and_lands_on_real_px4(px4, tmp_path):
-    """``utm4d fly`` (the real CLI) against a real PX4: healthy and armable, arm, take off, offboard
-    to the first waypoint, the plan at 20 Hz, hold, land, disarmed: exit 0 and the metrics."""
-    plan_file = tmp_path / "short.yaml"
-    plan_file.write_text("id: short\nmax_speed: 4.0\norigin: {lat: 37.41, lon: -6.0, alt: 0.0}\n"
-                         "waypoints:\n  - {x: 0, y: 0, z: 5, t: 0}\n  - {x: 12, y: 0, z: 5, t: 6}\n")
-    inst = px4(home=home_of(short_plan()))
-    r = subprocess.run([sys.executable, "-m", "utm4d.cli", "fly", str(plan_file), "--connect", inst.url,
-                        "--json", "--connect-timeout", "60"], cwd=ROOT, env=ENV, capture_output=True,
-                       text=True, timeout=240)
-    assert r.returncode == 0, r.stderr[-3000:]
-    doc = json.loads(r.stdout)
-    assert doc["status"] == "completed" and doc["follower"] == DEFAULT_FOLLOWER
-    for step in ("armed", "took off to ", "offboard: to the first waypoint", "following plan short",
-                 "landed and disarmed"):
-        assert step in r.stderr, step
-    assert doc["finish_time"] == pytest.approx(6.0, abs=0.6)
-    assert doc["space_error"]["mean"] < 0.5
-
-
 async def test_offboard_loss_makes_real_px4_fail_safe_and_the_flight_goes_on(px4):
     """The link cut for 3 s mid-plan (a relay drops every packet both ways): PX4 leaves offboard
     for its failsafe, AUTO.RTL, within COM_OF_LOSS_T (+ a heartbeat); the failsafe first holds
@@ -151,6 +131,7 @@ FOLLOWER_BOUNDS = {  # follower -> (space mean m, time mean s, finish tolerance 
 }
 
 
+@pytest.mark.heavy
 async def test_a_whole_plan_per_follower_on_real_px4(px4):
     """The paper's straight plan flown by every follower, all at once (one PX4 each): completed,
     the errors within their bounds, the 4D followers on schedule, the default never faster than
@@ -175,6 +156,7 @@ async def test_a_whole_plan_per_follower_on_real_px4(px4):
 # ------------------------------------------------------------------------------ the hub, the demo
 
 
+@pytest.mark.heavy
 def test_demo_px4_hub_with_three_real_px4_instances(tmp_path):
     """``utm4d demo --px4 DIR`` (scenario 2): the hub, three real PX4 SIH instances started and
     stopped by the demo, three flights: all complete, the hub revises only uav0, and the flown
@@ -210,7 +192,9 @@ def _is_ours(pid: int, build: Path) -> bool:
 
 def test_sih_script_runs_a_prebuilt_build_folder_and_fly_flies_it(tmp_path):
     """README's PX4 section for real: ``sitl/px4_sih_multi.sh --build DIR`` starts one PX4 per plan
-    at its home, ``utm4d fly`` flies it, and Ctrl-C (SIGINT) stops every PX4 it started."""
+    at its home; ``utm4d fly`` (the real CLI) flies it: healthy and armable, arm, take off, offboard
+    to the first waypoint, the plan at 20 Hz, hold, land, disarmed, exit 0 and the metrics; Ctrl-C
+    (SIGINT) stops every PX4 the script started."""
     from utm4d import px4sitl
 
     build = px4_build()
@@ -227,7 +211,13 @@ def test_sih_script_runs_a_prebuilt_build_folder_and_fly_flies_it(tmp_path):
                             f"udpin://127.0.0.1:{px4sitl.API_PORT_BASE + n}", "--json", "--connect-timeout", "60"],
                            cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=240)
         assert r.returncode == 0, r.stderr[-3000:]
-        assert json.loads(r.stdout)["status"] == "completed"
+        doc = json.loads(r.stdout)
+        assert doc["status"] == "completed" and doc["follower"] == DEFAULT_FOLLOWER
+        for step in ("armed", "took off to ", "offboard: to the first waypoint", "following plan short",
+                     "landed and disarmed"):
+            assert step in r.stderr, step
+        assert doc["finish_time"] == pytest.approx(6.0, abs=0.6)
+        assert doc["space_error"]["mean"] < 0.5
     finally:
         script.send_signal(signal.SIGINT)
         out, err = script.communicate(timeout=60)

@@ -9,7 +9,7 @@ hub and the ``fly`` tasks):
 - HEARTBEAT as a PX4 quadrotor with PX4 custom modes (main << 16 | sub << 24), SYS_STATUS with
   the pre-arm-check bit (MAVSDK's ``is_armable``), EXTENDED_SYS_STATE, ATTITUDE,
   LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION, AUTOPILOT_VERSION at
-  PX4-like rates; SET_MESSAGE_INTERVAL / REQUEST_MESSAGE honoured; PARAM_SET echoed;
+  PX4-like rates (ATTITUDE and GLOBAL_POSITION_INT slower: see DEFAULT_RATES); SET_MESSAGE_INTERVAL / REQUEST_MESSAGE honoured; PARAM_SET echoed;
 - COMMAND_LONG arm/disarm, takeoff, land, DO_SET_MODE with PX4's COMMAND_ACK results;
 - SET_POSITION_TARGET_LOCAL_NED (type_mask honoured); offboard refused unless setpoints already
   stream, and the COM_OF_LOSS_T failsafe to hold; land detection and auto-disarm.
@@ -39,6 +39,7 @@ DEFAULT_BASE_PORT = 14540  # PX4 SITL's offboard-API port for instance 0
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (lat deg, lon deg, alt m)
 PHYSICS_DT = 0.01  # s, model integration step in real time (100 Hz)
 MAX_CATCH_UP = 0.25  # s, most physics time integrated after a stalled event loop
+GEODETIC_PIVOT_M = 20.0  # m (|dn| + |de| + |dd|) from the last exact geodetic conversion
 
 # PX4 custom modes: custom_mode = main << 16 | sub << 24
 PX4_MAIN_MANUAL, PX4_MAIN_ALTCTL, PX4_MAIN_POSCTL, PX4_MAIN_AUTO = 1, 2, 3, 4
@@ -88,14 +89,18 @@ _CAPABILITIES = (
 )
 PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # v1.15.0 official
 
-#: default stream rates (Hz), close to PX4's "onboard" MAVLink mode; message id -> (name, Hz)
+#: default stream rates (Hz), close to PX4's "onboard" MAVLink mode except ATTITUDE and
+#: GLOBAL_POSITION_INT, which PX4 streams at 50-100 Hz and utm4d never reads (it flies on
+#: LOCAL_POSITION_NED): at 50 Hz they cost every mocked flight half its CPU in MAVSDK's processing
+#: (``utm4d demo --scenario 2``: 57 -> 31 CPU-s); a client may ask for more (SET_MESSAGE_INTERVAL).
+#: message id -> (name, Hz)
 DEFAULT_RATES: dict[int, tuple[str, float]] = {
     mavlink.MAVLINK_MSG_ID_HEARTBEAT: ("HEARTBEAT", 1.0),
     mavlink.MAVLINK_MSG_ID_SYS_STATUS: ("SYS_STATUS", 5.0),
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: ("EXTENDED_SYS_STATE", 5.0),
-    mavlink.MAVLINK_MSG_ID_ATTITUDE: ("ATTITUDE", 50.0),
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: ("ATTITUDE", 10.0),  # PX4: 50-100 Hz (see above)
     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: ("LOCAL_POSITION_NED", 30.0),
-    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: ("GLOBAL_POSITION_INT", 50.0),
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: ("GLOBAL_POSITION_INT", 10.0),  # PX4: 50 Hz
     mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: ("GPS_RAW_INT", 5.0),
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: ("HOME_POSITION", 0.5),
     mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: ("AUTOPILOT_VERSION", 0.0),
@@ -222,6 +227,7 @@ class MockVehicle:
             self._intervals[mid] = 1.0 / hz if hz > 0 else 0.0
         self._next_due: dict[int, float] = {}
         self._transport: asyncio.DatagramTransport | None = None
+        self._geo_pivot: tuple | None = None
         self._task: asyncio.Task | None = None
         self._t0 = 0.0
         self._gcs_seen: set[int] = set()
@@ -298,10 +304,18 @@ class MockVehicle:
         return self._task is not None and self.now >= self.config.armable_after_s
 
     def geodetic(self, position_ned: np.ndarray) -> tuple[float, float, float]:
-        """Local NED (m, origin at home) to lat, lon (deg), alt (m)."""
+        """Local NED (m, origin at home) to lat, lon (deg), alt (m).
+
+        pymap3d's exact conversion at a pivot within GEODETIC_PIVOT_M of the point, linear from
+        there (error < 0.1 mm, well below MAVLink's 1e-7 deg = 1 cm): the exact one is iterative
+        and was the mock's largest CPU cost at 50 Hz x 2 messages per vehicle."""
         n, e, d = (float(v) for v in position_ned)
-        lat, lon, alt = pymap3d.ned2geodetic(n, e, d, *self.home)
-        return float(lat), float(lon), float(alt)
+        pv = self._geo_pivot
+        if pv is None or abs(n - pv[0]) + abs(e - pv[1]) + abs(d - pv[2]) > GEODETIC_PIVOT_M:
+            pv = self._geo_pivot = _geodetic_pivot((n, e, d), self.home)
+        dn, de, dd = n - pv[0], e - pv[1], d - pv[2]
+        j = pv[4]
+        return tuple(pv[3][k] + j[k][0] * dn + j[k][1] * de + j[k][2] * dd for k in range(3))
 
     # ------------------------------------------------------------------ I/O
     def write(self, buf: bytes) -> None:
@@ -777,6 +791,26 @@ class MockVehicle:
         elif mid == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             mav.autopilot_version_send(_CAPABILITIES, PX4_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
                                        0, 0, 0x4D4F434B0000 + self.sysid)
+
+
+def _geodetic_pivot(ned: tuple[float, float, float], home: tuple[float, float, float]) -> tuple:
+    """(n, e, d, (lat, lon, alt) there, Jacobian d(lat, lon, alt)/d(n, e, d) by central differences
+    over +-1 m), for :meth:`MockVehicle.geodetic`."""
+    def exact(n: float, e: float, d: float) -> tuple[float, float, float]:
+        lat, lon, alt = pymap3d.ned2geodetic(n, e, d, *home)
+        return float(lat), float(lon), float(alt)
+
+    n, e, d = ned
+    at = exact(n, e, d)
+    cols = []
+    for k in range(3):
+        step = [0.0, 0.0, 0.0]
+        step[k] = 1.0
+        hi = exact(n + step[0], e + step[1], d + step[2])
+        lo = exact(n - step[0], e - step[1], d - step[2])
+        cols.append([(hi[i] - lo[i]) / 2.0 for i in range(3)])
+    jac = tuple(tuple(cols[k][i] for k in range(3)) for i in range(3))  # rows: lat, lon, alt
+    return n, e, d, at, jac
 
 
 def _wrap(a: float) -> float:

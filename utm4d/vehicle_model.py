@@ -34,6 +34,7 @@ carrot's errors on PX4 (:data:`utm4d.calibration.SITL_CARROT`) are a second chec
 from __future__ import annotations
 
 import math
+import sys
 from collections import deque
 from dataclasses import dataclass, replace
 
@@ -216,11 +217,10 @@ class VehicleModel:
 
     # ---------------------------------------------------------------- internals
     def _command(self, velocity_sp, position_sp, acceleration_sp=None, offboard=True) -> None:
-        v = None if velocity_sp is None else tuple(  # NaN velocity component = no feed-forward
-            np.nan_to_num(np.asarray(velocity_sp, float).reshape(3), nan=0.0).tolist())
-        p = None if position_sp is None else tuple(np.asarray(position_sp, float).reshape(3).tolist())
-        a = None if acceleration_sp is None else tuple(
-            np.nan_to_num(np.asarray(acceleration_sp, float).reshape(3), nan=0.0).tolist())
+        # plain floats, not numpy: this runs on every physics step of every mocked vehicle
+        v = None if velocity_sp is None else _floats3(velocity_sp, nan_to_zero=True)  # NaN = no feed-forward
+        p = None if position_sp is None else _floats3(position_sp)
+        a = None if acceleration_sp is None else _floats3(acceleration_sp, nan_to_zero=True)
         if v is None and p is None:  # hold: latch the position where the hold began
             if not self._holding:
                 self._hold = tuple(self.position.tolist())
@@ -415,6 +415,16 @@ class VehicleModel:
             vdot = [0.0, 0.0, 0.0]
         self._vdot = vdot
         return tuple(vel[i] + vdot[i] * h for i in range(3))
+
+
+def _floats3(x, nan_to_zero: bool = False) -> tuple[float, float, float]:
+    """A 3-vector (array, list, tuple) as three floats; if asked, as numpy's nan_to_num(nan=0):
+    NaN -> 0, +-inf -> the largest finite float."""
+    a, b, c = (float(v) for v in (x.reshape(3) if isinstance(x, np.ndarray) else x))
+    if nan_to_zero:
+        big = sys.float_info.max
+        a, b, c = (0.0 if v != v else (math.copysign(big, v) if math.isinf(v) else v) for v in (a, b, c))
+    return a, b, c
 
 
 def _latest(buf: deque, t: float) -> tuple:
