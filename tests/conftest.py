@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 
 import pytest
-from heavy import held
+from heavy import demand, tokens
 from hypothesis import settings
 from px4 import px4  # noqa: F401  (the fixture)
 
@@ -22,12 +22,9 @@ _PX4_OUTCOMES: dict[str, str] = {}
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
-    """A ``heavy`` test runs (setup, call, teardown: module fixtures set up for it included) under
-    the heavy-test lock of tests/heavy.py: exclusive when it is also ``px4``, else shared."""
-    if item.get_closest_marker("heavy") is None:
-        yield
-        return
-    with held(exclusive=item.get_closest_marker("px4") is not None):
+    """Every test runs (setup, call, teardown: module fixtures set up for it included) holding its
+    CPU tokens (tests/heavy.py), so the workers never ask more of the machine than it has."""
+    with tokens(demand(item)):
         yield
 
 

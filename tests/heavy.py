@@ -1,16 +1,15 @@
-"""Keep the biggest real-time tests apart across pytest-xdist workers (one machine, 2 cores).
+"""A CPU budget shared by the pytest-xdist workers of one machine: real-time tests get their cores.
 
-A test marked ``heavy`` flies real time with much of a core to itself (several mocked vehicles in
-one event loop, a hub under load, a precision comparison); a test marked ``heavy`` *and* ``px4``
-starts three or more real PX4 instances, whose SIH, estimator and controllers run SCHED_FIFO when
-PX4 may (CAP_SYS_NICE, e.g. as root) and then take whatever CPU they want. Measured on 2 cores: a
-five-PX4 test beside the three in-flight demo scenarios made every mocked flight miss its schedule
-("offboard refused: TIMEOUT", drones 10-15 s late), with and without SCHED_FIFO.
-
-So the big PX4 tests take an exclusive lock and the other heavy tests a shared one: heavy mocked
-flights run together and beside anything else, never beside a big PX4 test. The lock is a file in
-the temp folder (``flock``), so it also keeps apart two test runs on one machine. A waiting
-exclusive test closes a gate first, so a stream of shared ones cannot starve it.
+On 2 cores, four workers running CPU-bound tests left the real-time flights behind their schedules
+(measured 2026-12-21: drones 6-15 s late, "offboard refused: TIMEOUT", PX4 flights finishing 2.8 s
+late), and several real-time tests together did the same: the three in-flight scenarios need about
+0.7 core, a test flying five real PX4s about 1.1 (PX4's SIH, estimator and controllers run
+SCHED_FIFO when PX4 may, and then take what they want). So every test holds CPU tokens while it
+runs (setup, call, teardown): ``TOKENS`` per machine, a quarter core each, ``TOKENS_PER_CORE`` x
+``os.cpu_count()``. A test marked ``cpu(n)`` takes n, another real-time test (marked ``slow``)
+``SLOW_DEFAULT``, any other test ``CPU_DEFAULT``. Tokens are lock files (``flock``) in the temp
+folder, so two test runs on one machine share the budget too. A test that has waited longer than
+``AGING_S`` closes a gate (no test starts until it has its tokens), so big requests cannot starve.
 """
 
 from __future__ import annotations
@@ -19,28 +18,74 @@ import contextlib
 import fcntl
 import os
 import tempfile
+import time
 from pathlib import Path
 from typing import Iterator
 
-LOCK = Path(tempfile.gettempdir()) / "utm4d-tests-heavy.lock"
-GATE = Path(tempfile.gettempdir()) / "utm4d-tests-heavy.gate"
+TOKENS_PER_CORE = 4
+TOKENS = TOKENS_PER_CORE * max(2, os.cpu_count() or 2)
+CPU_DEFAULT = 3  # a CPU-bound test: most of a core
+SLOW_DEFAULT = 1  # a real-time flight of one mocked drone: a quarter core
+AGING_S = 3.0
+POLL_S = 0.05
+FOLDER = Path(tempfile.gettempdir())
+GATE = FOLDER / "utm4d-tests-cpu.gate"
 
 
 def _open(path: Path) -> int:
     return os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
 
 
-@contextlib.contextmanager
-def held(exclusive: bool) -> Iterator[None]:
-    """Hold the heavy-test lock, exclusive or shared, for the body (writer preference)."""
-    gate, lock = _open(GATE), _open(LOCK)
-    try:
-        fcntl.flock(gate, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
+def _try_take(n: int) -> list[int] | None:
+    """n free token files locked (their fds), or None (and none held)."""
+    held: list[int] = []
+    for i in range(TOKENS):
+        fd = _open(FOLDER / f"utm4d-tests-cpu.{i}.lock")
         try:
-            fcntl.flock(lock, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
-        finally:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            continue
+        held.append(fd)
+        if len(held) == n:
+            return held
+    for fd in held:
+        os.close(fd)
+    return None
+
+
+@contextlib.contextmanager
+def tokens(n: int) -> Iterator[None]:
+    """Hold n CPU tokens (at most TOKENS) for the body."""
+    n = max(1, min(int(n), TOKENS))
+    gate = _open(GATE)
+    start = time.monotonic()
+    closed = False
+    held: list[int] | None = None
+    try:
+        while held is None:
+            if not closed and time.monotonic() - start > AGING_S:
+                fcntl.flock(gate, fcntl.LOCK_EX)  # waits for the gate's other holder, if any
+                closed = True
+            if not closed:
+                fcntl.flock(gate, fcntl.LOCK_SH)  # blocks while an aged request holds the gate
+            held = _try_take(n)
+            if not closed:
+                fcntl.flock(gate, fcntl.LOCK_UN)
+            if held is None:
+                time.sleep(POLL_S)
+        if closed:
             fcntl.flock(gate, fcntl.LOCK_UN)
         yield
     finally:
-        os.close(lock)  # closing releases the flock
+        for fd in held or ():
+            os.close(fd)  # closing releases the flock
         os.close(gate)
+
+
+def demand(item) -> int:
+    """The tokens a collected test asks for."""
+    mark = item.get_closest_marker("cpu")
+    if mark is not None:
+        return int(mark.args[0])
+    return SLOW_DEFAULT if item.get_closest_marker("slow") is not None else CPU_DEFAULT

@@ -74,7 +74,7 @@ def pid_of(info: dict, member: str) -> int:
     return next(c["pid"] for c in info["components"] if c.get("id") == member)
 
 
-@pytest.mark.heavy
+@pytest.mark.cpu(2)
 @pytest.mark.slow
 async def test_monitor_sigkilled_8_s_before_a_three_drone_border_crossing(tmp_path):
     """Three drones cross one point on the border of two tiles held by two monitors, split over two
@@ -150,7 +150,7 @@ async def test_monitor_sigkilled_8_s_before_a_three_drone_border_crossing(tmp_pa
     assert proc.returncode == 0
 
 
-@pytest.mark.heavy
+@pytest.mark.cpu(2)
 @pytest.mark.slow
 async def test_gateway_sigkilled_mid_flight_its_drones_fly_on_through_the_other(tmp_path):
     """The gateway holding two drones is SIGKILLed mid-flight: their clients register with the other

@@ -113,7 +113,7 @@ async def _fly_with_mock(plan: Plan, params=None, **kw):
     return result, vehicle
 
 
-@pytest.mark.heavy
+@pytest.mark.cpu(2)
 @pytest.mark.slow
 @pytest.mark.parametrize("follower", ["feedforward"])
 async def test_single_plan_over_the_link_matches_offline_track(follower):
@@ -166,7 +166,7 @@ async def test_a_hold_wandering_to_its_bound_still_counts_as_at_the_first_waypoi
     assert any(e.startswith("following plan") for e in result.events), result.events
 
 
-@pytest.mark.heavy
+@pytest.mark.cpu(2)
 @pytest.mark.slow
 async def test_three_vehicles_at_once_share_one_clock():
     plans = load_plans([PLANS / f"uav{i}.yaml" for i in range(3)]).plans

@@ -704,7 +704,7 @@ def test_serve_cli(tmp_path):
 # end to end: hub + two mocked PX4 vehicles + two `fly` flights with the hub link (real time)
 
 
-@pytest.mark.heavy
+@pytest.mark.cpu(2)
 @pytest.mark.slow
 async def test_fly_with_hub_swaps_the_plan_mid_flight(tmp_path):
     from datetime import datetime, timedelta, timezone

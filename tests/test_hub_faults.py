@@ -679,7 +679,7 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.heavy
+@pytest.mark.cpu(2)
 @pytest.mark.slow
 async def test_sigkill_mid_flight_over_mocked_px4_and_fly(tmp_path):
     """End to end: two mocked PX4 vehicles flown by `fly` with the hub link; the real `utm4d serve`

@@ -32,7 +32,7 @@ def test_loadtest_cli_rejects_bad_values(capsys):
     assert "--side" in capsys.readouterr().err
 
 
-@pytest.mark.heavy
+@pytest.mark.cpu(3)
 @pytest.mark.slow
 async def test_200_drone_links_lose_no_message(tmp_path):
     res = await run_load(drones=200, duration=8.0, rate=2.0, tau=1.0, delta=10.0, workdir=tmp_path)

@@ -232,7 +232,7 @@ def _assert_on_schedule_and_separated(r: demo.DemoResult, drones: dict[str, demo
             assert dist >= DELTA, (a, b, dist, at)
 
 
-@pytest.mark.heavy
+@pytest.mark.cpu(3)
 @pytest.mark.slow
 def test_scenario_1_two_drones_only_the_lower_priority_one_is_revised(flown):
     r = flown[1]
@@ -248,7 +248,7 @@ def test_scenario_1_two_drones_only_the_lower_priority_one_is_revised(flown):
     _assert_on_schedule_and_separated(r, drones)
 
 
-@pytest.mark.heavy
+@pytest.mark.cpu(3)
 @pytest.mark.slow
 def test_scenario_2_three_drones_same_resolution_on_schedule_separated(flown):
     r = flown[2]
@@ -261,7 +261,7 @@ def test_scenario_2_three_drones_same_resolution_on_schedule_separated(flown):
     _assert_on_schedule_and_separated(r, drones)
 
 
-@pytest.mark.heavy
+@pytest.mark.cpu(3)
 @pytest.mark.slow
 def test_scenario_2_no_new_conflict_with_uav2(flown):
     """The paper: "the same resolution, and no new conflict with UAV 2" (uav0's revised plan passes
@@ -273,7 +273,7 @@ def test_scenario_2_no_new_conflict_with_uav2(flown):
     assert {d.id: d.revisions for d in r.drones}["uav2"] == 0
 
 
-@pytest.mark.heavy
+@pytest.mark.cpu(3)
 @pytest.mark.slow
 def test_scenario_3_constant_speed_runs_late_and_loses_separation_to_uav2(flown):
     r = flown[3]

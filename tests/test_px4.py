@@ -28,7 +28,8 @@ from utm4d.plans import Origin, Plan, load_plans
 
 # one xdist worker flies them one after the other (--dist loadgroup): several real PX4s at once
 # beside the rest of the suite starve the 2 cores (the mock's real-time tests then miss their rates)
-pytestmark = [pytest.mark.px4, pytest.mark.slow, pytest.mark.xdist_group("px4")]
+# cpu(2): one or two PX4s (each about 0.2 core) and their flights (tests/heavy.py)
+pytestmark = [pytest.mark.px4, pytest.mark.slow, pytest.mark.cpu(2), pytest.mark.xdist_group("px4")]
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANS = ROOT / "flightplans"
@@ -131,7 +132,7 @@ FOLLOWER_BOUNDS = {  # follower -> (space mean m, time mean s, finish tolerance 
 }
 
 
-@pytest.mark.heavy
+@pytest.mark.cpu(5)
 async def test_a_whole_plan_per_follower_on_real_px4(px4):
     """The paper's straight plan flown by every follower, all at once (one PX4 each): completed,
     the errors within their bounds, the 4D followers on schedule, the default never faster than
@@ -156,7 +157,7 @@ async def test_a_whole_plan_per_follower_on_real_px4(px4):
 # ------------------------------------------------------------------------------ the hub, the demo
 
 
-@pytest.mark.heavy
+@pytest.mark.cpu(4)
 def test_demo_px4_hub_with_three_real_px4_instances(tmp_path):
     """``utm4d demo --px4 DIR`` (scenario 2): the hub, three real PX4 SIH instances started and
     stopped by the demo, three flights: all complete, the hub revises only uav0, and the flown

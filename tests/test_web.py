@@ -331,7 +331,7 @@ def _js_errors(logs: list[dict]) -> list[dict]:
 @pytest.mark.slow
 @pytest.mark.skipif(not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)),
                     reason="needs Debian packages chromium and chromium-driver (/usr/bin/chromium, /usr/bin/chromedriver)")
-@pytest.mark.heavy
+@pytest.mark.cpu(3)
 def test_page_in_headless_chromium_during_demo_scenario_2(tmp_path):
     pytest.importorskip("selenium", reason="selenium (test extra) not installed")
     import re
