@@ -132,7 +132,7 @@ FOLLOWER_BOUNDS = {  # follower -> (space mean m, time mean s, finish tolerance 
 }
 
 
-@pytest.mark.cpu(5)
+@pytest.mark.cpu(8)  # the whole machine (2 cores): feedforward 0.34 m > 0.3 beside other tests
 async def test_a_whole_plan_per_follower_on_real_px4(px4):
     """The paper's straight plan flown by every follower, all at once (one PX4 each): completed,
     the errors within their bounds, the 4D followers on schedule, the default never faster than
