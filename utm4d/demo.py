@@ -526,18 +526,6 @@ async def run_demo(config: DemoConfig | None = None, on_event: Callable[[DemoEve
     return result
 
 
-async def run_many(configs: Sequence[DemoConfig], on_event: Callable[[int, DemoEvent], Any] | None = None,
-                   stop: asyncio.Event | None = None) -> list[DemoResult]:
-    """Several scenarios at once in one event loop (separate hubs, ports and vehicles)."""
-    total = sum(len(c.plans) if c.plans is not None else len(SCENARIOS[c.scenario].drones) for c in configs)
-    async with asyncio.TaskGroup() as tg:
-        tasks = [
-            tg.create_task(run_demo(c, (lambda e, n=c.scenario: on_event(n, e)) if on_event else None, stop, total))
-            for c in configs
-        ]
-    return [t.result() for t in tasks]
-
-
 # ---------------------------------------------------------------------------------------------
 # Plots (Fig. 14-16: 3D paths, pairwise distances against the delta line)
 

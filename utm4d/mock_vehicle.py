@@ -9,7 +9,8 @@ hub and the ``fly`` tasks):
 - HEARTBEAT as a PX4 quadrotor with PX4 custom modes (main << 16 | sub << 24), SYS_STATUS with
   the pre-arm-check bit (MAVSDK's ``is_armable``), EXTENDED_SYS_STATE, ATTITUDE,
   LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION, AUTOPILOT_VERSION at
-  PX4-like rates (ATTITUDE and GLOBAL_POSITION_INT slower: see DEFAULT_RATES); SET_MESSAGE_INTERVAL / REQUEST_MESSAGE honoured; PARAM_SET echoed;
+  PX4-like rates (ATTITUDE and GLOBAL_POSITION_INT slower: see DEFAULT_RATES);
+  SET_MESSAGE_INTERVAL / REQUEST_MESSAGE honoured; PARAM_SET echoed;
 - COMMAND_LONG arm/disarm, takeoff, land, DO_SET_MODE with PX4's COMMAND_ACK results;
 - SET_POSITION_TARGET_LOCAL_NED (type_mask honoured); offboard refused unless setpoints already
   stream, and the COM_OF_LOSS_T failsafe to hold; land detection and auto-disarm.
