@@ -22,10 +22,12 @@ import argparse
 import concurrent.futures
 import json
 import os
+import random
 import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -39,12 +41,28 @@ from utm4d.mock_vehicle import DEFAULT_HOME, plan_home  # noqa: E402
 from utm4d.plans import load_plans  # noqa: E402
 
 
+def boot_wait(plan: str, follower: str, k: int, span: tuple[float, float]) -> float:
+    """Seconds to leave a fresh PX4 on the ground before flight ``k`` of ``plan`` / ``follower``:
+    drawn uniformly from ``span``, seeded by the flight's name (the same flight waits the same).
+
+    Why: PX4's SIH draws all its sensor noise from C's ``rand()``, never seeded, so every boot
+    replays the same noise sequence, and the EKF's velocity-estimate drift it causes is the same
+    function of the time since boot in every flight (``python sitl/sih_noise.py`` on the logs).
+    Flights that start the same time after boot all meet the same drift: not independent samples.
+    A random wait makes each flight meet a different stretch of it."""
+    lo, hi = span
+    return random.Random(f"{plan}/{follower}/{k}").uniform(lo, hi) if hi > lo else float(lo)
+
+
 def fly_once(build: str, plan_file: Path, follower: str, out: Path, options: list[str] = (),
-             ulg: bool = False) -> dict:
+             ulg: bool = False, wait_s: float = 0.0) -> dict:
     plan = load_plans([plan_file]).plans[0]
     with tempfile.TemporaryDirectory(prefix="utm4d-px4-flight-") as tmp:
         inst = _start(build, plan_home(plan, DEFAULT_HOME), Path(tmp), logger=ulg)
+        booted = time.monotonic()
         try:
+            time.sleep(wait_s)
+            launched = time.monotonic() - booted
             r = subprocess.run([sys.executable, "-m", "utm4d.cli", "fly", str(plan_file), "--connect", inst.url,
                                 "--follower", follower, "--json", "--log", str(out.with_suffix(".csv")),
                                 "--connect-timeout", "60", "--log-level", "warning",
@@ -59,13 +77,13 @@ def fly_once(build: str, plan_file: Path, follower: str, out: Path, options: lis
     if r.returncode != 0 or not r.stdout.strip():
         raise RuntimeError(f"{out.name}: fly exited {r.returncode}: {r.stderr[-500:]}")
     doc = json.loads(r.stdout)
+    doc["px4_boot_wait_s"] = wait_s  # s on the ground after PX4's start, before `fly` was launched
+    doc["px4_started_to_fly_s"] = launched
     out.with_suffix(".json").write_text(json.dumps(doc) + "\n")
     return doc
 
 
 def _start(build: str, home, run_root: Path, logger: bool = False):
-    import time
-
     deadline = time.monotonic() + 600
     while True:
         try:
@@ -127,6 +145,10 @@ def main(argv=None) -> int:
     ap.add_argument("--ulg", action="store_true",
                     help="PX4's .ulg logger on, each flight's log kept as OUT/<plan>_<follower>_<n>.ulg "
                          "(~8 MB per 30 s; for sitl/ulog_estimate.py, sitl/accel_error.py)")
+    ap.add_argument("--boot-wait", nargs=2, type=float, default=(0.0, 60.0), metavar=("MIN", "MAX"),
+                    help="s on the ground after PX4's start before each flight, uniform in [MIN, MAX], seeded "
+                         "by the flight's name (default 0 60: SIH replays the same sensor noise on every boot, "
+                         "so flights must not all start the same time after it; 0 0 for none)")
     ap.add_argument("--report", action="store_true", help="print the tables from OUT's flights")
     ap.add_argument("--plans-dir", type=Path, default=ROOT / "flightplans", help="where --report finds the plans")
     args = ap.parse_args(argv)
@@ -138,7 +160,7 @@ def main(argv=None) -> int:
         jobs = [(p, f, k) for k in range(args.flights) for p in args.plans for f in args.followers]
         with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
             futs = {pool.submit(fly_once, args.build, p, f, args.out / f"{p.stem}_{f}_{k}", args.follower_option,
-                               args.ulg): (p, f, k)
+                                args.ulg, boot_wait(p.stem, f, k, tuple(args.boot_wait))): (p, f, k)
                     for p, f, k in jobs if not (args.out / f"{p.stem}_{f}_{k}.json").exists()}
             for fut in concurrent.futures.as_completed(futs):
                 p, f, k = futs[fut]

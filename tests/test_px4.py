@@ -174,8 +174,8 @@ def test_demo_px4_hub_with_three_real_px4_instances(tmp_path):
     assert by_id["uav0"]["revisions"] >= 1 and by_id["uav1"]["revisions"] == 0
     for d in doc["drones"]:
         assert abs(d["finish_error"]) < 1.0, d
-    for pair in doc["pairs"]:
-        assert not pair["below_safety_distance"], pair
+    for pair in doc["pairs"]:  # on failure: every drone's errors and the hub's events, to tell why
+        assert not pair["below_safety_distance"], (pair, doc["drones"], doc["conflicts"], doc["events"])
     assert (out / "scenario2_distances.png").is_file()
     left = subprocess.run(["pgrep", "-f", str(build / "bin" / "px4")], capture_output=True, text=True).stdout
     assert not left.strip() or all(not _is_ours(int(pid), build) for pid in left.split())
