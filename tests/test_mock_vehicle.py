@@ -341,3 +341,32 @@ def test_plan_home_under_first_waypoint():
     e, n, u = pymap3d.geodetic2enu(lat, lon, alt, origin.lat, origin.lon, origin.alt)
     assert (e, n, u) == pytest.approx((30.0, -40.0, 0.0), abs=1e-6)
     assert set(MODES) >= {"HOLD", "TAKEOFF", "LAND", "OFFBOARD"}
+
+
+def test_extra_params_override_the_mocks_defaults_and_unknown_names_are_refused():
+    from utm4d.mock_vehicle import EXTRA_PARAMS
+
+    plan = Plan("p", 0, 4.0, np.array([[0.0, 0.0, 10.0, 0.0], [10.0, 0.0, 10.0, 5.0]]), None)
+    configs = fleet_configs([plan, plan], extra_params={"MPC_LAND_CRWL": 1.0})
+    for c in configs:
+        v = MockVehicle(c)
+        assert v.params["MPC_LAND_CRWL"][0] == 1.0
+        assert all(v.params[k][0] == EXTRA_PARAMS[k] for k in EXTRA_PARAMS if k != "MPC_LAND_CRWL")
+    assert configs[0].extra_params is not configs[1].extra_params  # each vehicle its own
+    assert MockVehicle(MockConfig()).params["MPC_LAND_CRWL"][0] == EXTRA_PARAMS["MPC_LAND_CRWL"]  # default
+    with pytest.raises(ValueError, match="unknown parameter.*MPC_LAND_CRAWL"):
+        MockVehicle(MockConfig(extra_params={"MPC_LAND_CRAWL": 1.0}))
+
+
+def test_sim_param_texts_split_into_px4_params_and_extra_params():
+    from utm4d.mock_vehicle import parse_params
+    from utm4d.vehicle_model import PX4Params
+
+    params, extra = parse_params(["MPC_LAND_SPEED=1.5", "MPC_LAND_CRWL=1", " COM_DISARM_LAND =0.5"])
+    assert params == PX4Params(MPC_LAND_SPEED=1.5) and extra == {"MPC_LAND_CRWL": 1.0, "COM_DISARM_LAND": 0.5}
+    assert parse_params(None) == (PX4Params(), {})
+    for bad, why in (("MPC_LAND_SPEED", "expected NAME=VALUE"), ("=1", "expected NAME=VALUE"),
+                     ("MPC_LAND_SPEED=fast", "expected a number"), ("MPC_LAND_SPEED=nan", "finite"),
+                     ("NO_SUCH=1", "no parameter 'NO_SUCH'"), ("DEAD_TIME_XY=0", "no parameter")):
+        with pytest.raises(ValueError, match=why):
+            parse_params([bad])

@@ -1018,6 +1018,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=NONNEGATIVE, default=0.0, help="GNSS position noise std, m (default 0)")
     p.add_argument("--seed", type=int, default=None, help="random seed (vehicle i uses SEED+i; default: random)")
     p.add_argument("--armable-after", type=NONNEGATIVE, default=1.0, help="s before pre-arm checks pass (default 1)")
+    p.add_argument("--param", action="append", default=None, metavar="NAME=VALUE",
+                   help="a PX4 parameter of every vehicle, e.g. MPC_LAND_SPEED=1.5 (repeatable; default PX4's)")
     p.add_argument("--print-homes", action="store_true", help="print 'instance port sysid lat lon alt' and exit")
     _add_log_level(p, "info")
 

@@ -126,6 +126,37 @@ EXTRA_PARAMS: dict[str, float] = {
 LAND_DETECT_LAG = 1.0
 
 
+def _exposed(name: str) -> bool:
+    """Whether the mock shows the :class:`PX4Params` field ``name`` as a PX4 parameter."""
+    return name.isupper() and not name.startswith(("DEAD_", "ATT_", "THR_", "DRIFT_", "GUST_", "GNSS_"))
+
+
+def parse_params(items: Sequence[str] | None) -> tuple[PX4Params, dict[str, float]]:
+    """``NAME=VALUE`` texts (``utm4d sim --param``) as the ``params`` and ``extra_params`` of
+    :func:`fleet_configs`: any parameter the mock shows (of :class:`PX4Params` or EXTRA_PARAMS),
+    ValueError naming the text."""
+    model: dict[str, float] = {}
+    extra: dict[str, float] = {}
+    for item in items or ():
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--param {item!r}: expected NAME=VALUE")
+        try:
+            value = float(text)
+        except ValueError:
+            raise ValueError(f"--param {item!r}: expected a number after '='") from None
+        if not math.isfinite(value):
+            raise ValueError(f"--param {item!r}: expected a finite number")
+        if key in EXTRA_PARAMS:
+            extra[key] = value
+        elif key in PX4Params.__dataclass_fields__ and _exposed(key):
+            model[key] = value
+        else:
+            raise ValueError(f"--param {item!r}: the mock has no parameter {key!r}")
+    return replace(PX4Params(), **model), extra
+
+
 def ned_to_enu(v: np.ndarray) -> np.ndarray:
     """Swap a local NED vector (north, east, down) to ENU (east, north, up); also the inverse."""
     v = np.asarray(v, dtype=float)
@@ -152,6 +183,9 @@ class MockConfig:
     armable_after_s: float = 1.0  # s after start before pre-arm checks pass (PX4 SITL: ~5 s)
     rates: dict[int, float] = field(default_factory=dict)  # msg id -> Hz overrides
     name: str | None = None
+    #: overrides of EXTRA_PARAMS (name -> value; e.g. a quicker MPC_LAND_CRWL for tests that
+    #: check plumbing, not flight figures); a name the mock does not know is a ValueError
+    extra_params: dict[str, float] = field(default_factory=dict)
 
     @property
     def port(self) -> int:
@@ -199,9 +233,12 @@ class MockVehicle:
                                   noise_m=c.noise_m, seed=c.seed)
         self.params: dict[str, tuple[float, int]] = {}
         for name, value in vars(c.params).items():
-            if name.isupper() and not name.startswith(("DEAD_", "ATT_", "THR_", "DRIFT_", "GUST_", "GNSS_")):
+            if _exposed(name):
                 self.params[name] = (float(value), mavlink.MAV_PARAM_TYPE_REAL32)
-        for name, value in EXTRA_PARAMS.items():
+        unknown = sorted(set(c.extra_params) - set(EXTRA_PARAMS))
+        if unknown:
+            raise ValueError(f"{self.label}: extra_params: unknown parameter(s) {', '.join(unknown)}")
+        for name, value in {**EXTRA_PARAMS, **c.extra_params}.items():
             self.params.setdefault(name, (float(value), mavlink.MAV_PARAM_TYPE_REAL32))
         self._param_names = sorted(self.params)
         # state
@@ -849,9 +886,11 @@ def home_offset(home: tuple[float, float, float], east_m: float) -> tuple[float,
 def fleet_configs(plans: Sequence[Any] = (), *, count: int | None = None, base_port: int = DEFAULT_BASE_PORT,
                   home: tuple[float, float, float] = DEFAULT_HOME, wind_mps: float = 0.0,
                   noise_m: float = 0.0, seed: int | None = None, armable_after_s: float = 1.0,
-                  params: PX4Params | None = None) -> list[MockConfig]:
+                  params: PX4Params | None = None,
+                  extra_params: dict[str, float] | None = None) -> list[MockConfig]:
     """One :class:`MockConfig` per plan (or ``count`` vehicles without plans): instance i on port
-    ``base_port + i`` with sysid i + 1."""
+    ``base_port + i`` with sysid i + 1. ``params`` / ``extra_params``: the PX4 parameters of every
+    vehicle (default :class:`PX4Params` and :data:`EXTRA_PARAMS`)."""
     n = len(plans) if plans else (count if count is not None else 1)
     if plans and count is not None and count != len(plans):
         raise ValueError(f"--count {count} does not match the {len(plans)} plans given")
@@ -862,7 +901,8 @@ def fleet_configs(plans: Sequence[Any] = (), *, count: int | None = None, base_p
         out.append(MockConfig(instance=i, home=h, target_port=base_port + i, params=params or PX4Params(),
                               wind_mps=wind_mps, noise_m=noise_m,
                               seed=None if seed is None else seed + i, armable_after_s=armable_after_s,
-                              name=f"vehicle {i + 1}" + (f" ({plan.id})" if plan is not None else "")))
+                              name=f"vehicle {i + 1}" + (f" ({plan.id})" if plan is not None else ""),
+                              extra_params=dict(extra_params or {})))
     return out
 
 
@@ -908,9 +948,10 @@ def cli_sim(args: Any, plans: Sequence[Any]) -> int:
         raise ValueError("--wind and --noise must be >= 0")
     if not args.armable_after >= 0:
         raise ValueError("--armable-after must be >= 0")
+    params, extra_params = parse_params(getattr(args, "param", None))
     configs = fleet_configs(plans, count=args.count, base_port=args.base_port, home=home,
                             wind_mps=args.wind, noise_m=args.noise, seed=args.seed,
-                            armable_after_s=args.armable_after)
+                            armable_after_s=args.armable_after, params=params, extra_params=extra_params)
     if args.print_homes:
         for c in configs:
             print(f"{c.instance} {c.port} {c.system_id} {c.home[0]:.8f} {c.home[1]:.8f} {c.home[2]:.3f}")
