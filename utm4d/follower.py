@@ -35,7 +35,7 @@ point minus now, s; negative = behind schedule) and ``space_error`` (m) of the l
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Callable, Protocol, Sequence, runtime_checkable
 
 import bisect
 import math
@@ -866,21 +866,30 @@ def parse_follower_options(name: str, items: list[str] | None) -> dict[str, floa
         raise ValueError(f"unknown follower {name!r} (choose from {', '.join(FOLLOWERS)})")
     known = {k for c in (cls, _CurveFollower) for k, p in inspect.signature(c.__init__).parameters.items()
              if p.kind is p.KEYWORD_ONLY and type(p.default) in (int, float)} - {"rate_hz", "spacing"}
+    opts = ", ".join(sorted(known))
+    return parse_number_options("--follower-option", items,
+                                lambda key: None if key in known else f"{name} has no option {key!r} (options: {opts})")
+
+
+def parse_number_options(flag: str, items: Sequence[str] | None,
+                         refuse: Callable[[str], str | None]) -> dict[str, float]:
+    """``NAME=VALUE`` texts of option ``flag`` as {NAME: finite number}; ``refuse(NAME)`` says why a
+    name is not taken (None: taken). ValueError naming the text (also ``utm4d sim --param``)."""
     out: dict[str, float] = {}
     for item in items or []:
         key, sep, text = item.partition("=")
         key = key.strip()
         if not sep or not key:
-            raise ValueError(f"--follower-option {item!r}: expected NAME=VALUE")
-        if key not in known:
-            opts = ", ".join(sorted(known))
-            raise ValueError(f"--follower-option {item!r}: {name} has no option {key!r} (options: {opts})")
+            raise ValueError(f"{flag} {item!r}: expected NAME=VALUE")
+        why = refuse(key)
+        if why is not None:
+            raise ValueError(f"{flag} {item!r}: {why}")
         try:
             value = float(text)
         except ValueError:
-            raise ValueError(f"--follower-option {item!r}: expected a number after '='") from None
+            raise ValueError(f"{flag} {item!r}: expected a number after '='") from None
         if not math.isfinite(value):
-            raise ValueError(f"--follower-option {item!r}: expected a finite number")
+            raise ValueError(f"{flag} {item!r}: expected a finite number")
         out[key] = value
     return out
 

@@ -135,26 +135,15 @@ def parse_params(items: Sequence[str] | None) -> tuple[PX4Params, dict[str, floa
     """``NAME=VALUE`` texts (``utm4d sim --param``) as the ``params`` and ``extra_params`` of
     :func:`fleet_configs`: any parameter the mock shows (of :class:`PX4Params` or EXTRA_PARAMS),
     ValueError naming the text."""
-    model: dict[str, float] = {}
-    extra: dict[str, float] = {}
-    for item in items or ():
-        key, sep, text = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ValueError(f"--param {item!r}: expected NAME=VALUE")
-        try:
-            value = float(text)
-        except ValueError:
-            raise ValueError(f"--param {item!r}: expected a number after '='") from None
-        if not math.isfinite(value):
-            raise ValueError(f"--param {item!r}: expected a finite number")
-        if key in EXTRA_PARAMS:
-            extra[key] = value
-        elif key in PX4Params.__dataclass_fields__ and _exposed(key):
-            model[key] = value
-        else:
-            raise ValueError(f"--param {item!r}: the mock has no parameter {key!r}")
-    return replace(PX4Params(), **model), extra
+    from .follower import parse_number_options
+
+    def refuse(key: str) -> str | None:
+        known = key in EXTRA_PARAMS or (key in PX4Params.__dataclass_fields__ and _exposed(key))
+        return None if known else f"the mock has no parameter {key!r}"
+
+    values = parse_number_options("--param", items, refuse)
+    model = {k: v for k, v in values.items() if k not in EXTRA_PARAMS}
+    return replace(PX4Params(), **model), {k: v for k, v in values.items() if k in EXTRA_PARAMS}
 
 
 def ned_to_enu(v: np.ndarray) -> np.ndarray:
