@@ -28,6 +28,8 @@ import yaml
 from utm4d import cli, demo, plans, progress
 from utm4d.cli import build_parser, main
 
+from quickmock import quick_sim_args  # the status-line test's mock: quick take-off and landing
+
 ROOT = Path(__file__).resolve().parents[1]
 PLANS = ROOT / "flightplans"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
@@ -488,7 +490,7 @@ def test_fly_prints_a_status_line_through_the_whole_flight(tmp_path):
                          "waypoints:\n  - {x: 0, y: 0, z: 4, t: 0}\n  - {x: 12, y: 5, z: 5, t: 6}\n")
     port = _free_udp_port()
     sim = subprocess.Popen([sys.executable, "-m", "utm4d.cli", "sim", str(plan_file), "--base-port", str(port),
-                            "--armable-after", "0"], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
+                            "--armable-after", "0", *quick_sim_args()], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL)
     try:
         fly = subprocess.run([sys.executable, "-m", "utm4d.cli", "fly", str(plan_file), "--connect",

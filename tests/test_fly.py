@@ -30,6 +30,8 @@ from utm4d.plans import Origin, Plan, load_plans
 from utm4d.tracking import metrics, simulate
 from utm4d.vehicle_link import VehicleError
 
+from quickmock import QUICK_EXTRA_PARAMS, quick, quick_fleet, quick_sim_args
+
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANS = ROOT / "flightplans"
@@ -101,9 +103,10 @@ def test_bad_start_at_is_a_usage_error():
 # ------------------------------------------------------------------------------------ slow
 
 
-async def _fly_with_mock(plan: Plan, params=None, **kw):
+async def _fly_with_mock(plan: Plan, params=None, extra_params=None, **kw):
     port = free_udp_port()
-    cfg = fleet_configs([plan], base_port=port, armable_after_s=0.0, seed=3, params=params)[0]
+    cfg = fleet_configs([plan], base_port=port, armable_after_s=0.0, seed=3, params=params,
+                        extra_params=extra_params)[0]
     vehicle = MockVehicle(cfg)
     await vehicle.start()
     try:
@@ -118,7 +121,9 @@ async def _fly_with_mock(plan: Plan, params=None, **kw):
 @pytest.mark.parametrize("follower", ["feedforward"])
 async def test_single_plan_over_the_link_matches_offline_track(follower):
     plan = load_plans([PLANS / "single.yaml"]).plans[0]
-    result, vehicle = await _fly_with_mock(plan, follower=follower)
+    # the default take-off; the quick landing (tests/quickmock.py) comes after the log ends
+    result, vehicle = await _fly_with_mock(plan, params=quick(takeoff=False), extra_params=QUICK_EXTRA_PARAMS,
+                                           follower=follower)
     assert result.status == "completed", result.events
     assert not vehicle.armed and vehicle.on_ground  # landed and auto-disarmed
     online = result.metrics
@@ -145,7 +150,8 @@ async def test_a_plan_over_before_the_first_waypoint_is_reached_is_an_error_not_
     slow = replace(PX4Params(), MPC_TKO_SPEED=0.4)
     start = datetime.now(timezone.utc)
     with pytest.raises(VehicleError, match=r"plan short ended [0-9.]+ s before the drone reached its first waypoint"):
-        await _fly_with_mock(short_plan(), params=slow, follower="carrot", start_at=start)
+        await _fly_with_mock(short_plan(), params=quick(slow, takeoff=False), extra_params=QUICK_EXTRA_PARAMS,
+                             follower="carrot", start_at=start)
 
 
 @pytest.mark.slow
@@ -161,7 +167,8 @@ async def test_a_hold_wandering_to_its_bound_still_counts_as_at_the_first_waypoi
     assert ARRIVE_RADIUS_M >= float(np.sqrt(3.0)) * base.HOLD_DRIFT_MAX
     # a random walk that reaches the 1 m bound within ~1 s of the hold and stays there
     wander = replace(base, HOLD_DRIFT_XY=20.0, HOLD_DRIFT_Z=20.0, HOLD_DRIFT_TC=1000.0)
-    result, _ = await _fly_with_mock(short_plan(), params=wander, follower="carrot")
+    result, _ = await _fly_with_mock(short_plan(), params=quick(wander, takeoff=False),
+                                     extra_params=QUICK_EXTRA_PARAMS, follower="carrot")
     assert result.status == "completed", result.events
     assert any(e.startswith("following plan") for e in result.events), result.events
 
@@ -169,14 +176,19 @@ async def test_a_hold_wandering_to_its_bound_still_counts_as_at_the_first_waypoi
 @pytest.mark.cpu(2)
 @pytest.mark.slow
 async def test_three_vehicles_at_once_share_one_clock():
-    plans = load_plans([PLANS / f"uav{i}.yaml" for i in range(3)]).plans
+    # the paper's three plans up to t = 22.5 s (4 waypoints; the clock, not the figures, is tested
+    # here), flown by mocks with the quick take-off and landing (tests/quickmock.py)
+    plans = [p.with_waypoints(p.waypoints[:4])
+             for p in load_plans([PLANS / f"uav{i}.yaml" for i in range(3)]).plans]
+    assert all(p.waypoints[-1, 3] == 22.5 for p in plans)
     base = free_udp_port()
-    configs = fleet_configs(plans, base_port=base, armable_after_s=0.0, seed=5)
+    configs = quick_fleet(plans, base_port=base, armable_after_s=0.0, seed=5)
     # consecutive ports must all be free; fall back to per-vehicle free ports
     for c in configs[1:]:
         c.target_port = free_udp_port()
     vehicles = [MockVehicle(c) for c in configs]
-    start = datetime.now(timezone.utc) + timedelta(seconds=25)
+    # 21 s: the default take-off's 25 s less the ~4 s the quick one saves (same room at the start)
+    start = datetime.now(timezone.utc) + timedelta(seconds=21)
     samples: dict[str, int] = {p.id: 0 for p in plans}
 
     def on_sample(s):
@@ -206,7 +218,7 @@ async def test_three_vehicles_at_once_share_one_clock():
 async def test_link_loss_mid_flight_is_survived():
     plan = short_plan()
     port = free_udp_port()
-    vehicle = MockVehicle(fleet_configs([plan], base_port=port, armable_after_s=0.0, seed=4)[0])
+    vehicle = MockVehicle(quick_fleet([plan], base_port=port, armable_after_s=0.0, seed=4)[0])
     await vehicle.start()
     seen: list[float] = []
 
@@ -244,7 +256,7 @@ async def test_a_link_loss_beyond_the_failsafe_delay_is_taken_back():
     plan = Plan("long", 0, 4.0, np.array([[0.0, 0.0, 4.0, 0.0], [30.0, 0.0, 4.0, 20.0]]),
                 Origin(lat=37.41, lon=-6.0, alt=0.0))
     port = free_udp_port()
-    vehicle = MockVehicle(fleet_configs([plan], base_port=port, armable_after_s=0.0, seed=4)[0])
+    vehicle = MockVehicle(quick_fleet([plan], base_port=port, armable_after_s=0.0, seed=4)[0])
     await vehicle.start()
     seen: list[float] = []
     modes: list[str] = []
@@ -280,7 +292,7 @@ def test_cli_sim_and_fly_log_json_plot_and_sigint(tmp_path):
         "id: short\nmax_speed: 4.0\norigin: {lat: 37.41, lon: -6.0, alt: 0.0}\n"
         "waypoints:\n  - {x: 0, y: 0, z: 4, t: 0}\n  - {x: 12, y: 5, z: 5, t: 6}\n")
     port = free_udp_port()
-    sim = utm4d("sim", str(plan_file), "--base-port", str(port), "--armable-after", "0")
+    sim = utm4d("sim", str(plan_file), "--base-port", str(port), "--armable-after", "0", *quick_sim_args())
     try:
         csv, plots = tmp_path / "log.csv", tmp_path / "plots"
         fly_ = utm4d("fly", str(plan_file), "--connect", f"udpin://127.0.0.1:{port}", "--json",
@@ -399,7 +411,8 @@ async def test_plan_revision_mid_flight_through_the_hook():
             updates.put_nowait(np.zeros((1, 4)))  # not a plan
             updates.put_nowait(revised)
 
-    result, vehicle = await _fly_with_mock(plan, plan_updates=updates, on_sample=on_sample)
+    result, vehicle = await _fly_with_mock(plan, params=quick(), extra_params=QUICK_EXTRA_PARAMS,
+                                           plan_updates=updates, on_sample=on_sample)
     text = "\n".join(result.events)
     assert result.status == "completed", text
     assert "plan revision refused" in text and "plan revised: 3 waypoints" in text

@@ -711,17 +711,21 @@ async def test_fly_with_hub_swaps_the_plan_mid_flight(tmp_path):
 
     from utm4d.flight import fly
     from utm4d.hub_client import flight_link
-    from utm4d.mock_vehicle import MockVehicle, fleet_configs
+    from utm4d.mock_vehicle import MockVehicle
+
+    from quickmock import quick_fleet  # quick take-off and landing: the hub link is tested here
 
     hi, lo = crossing_pair()
     delta, t_end = 5.0, 24.0
     # horizon 8 s: the conflict (within delta + margin from t = 13.2 s) is first seen in flight
     cfg = HubConfig(safety_distance=delta, tau=1.0, horizon=8.0, margin=2.0)
     hub = Hub(cfg, authority(), Journal(tmp_path / "j.sqlite"))
-    configs = fleet_configs([hi, lo], base_port=free_udp_port(), armable_after_s=0.0, seed=3)
+    configs = quick_fleet([hi, lo], base_port=free_udp_port(), armable_after_s=0.0, seed=3)
     configs[1].target_port = free_udp_port()
     vehicles = [MockVehicle(c) for c in configs]
-    start = datetime.now(timezone.utc) + timedelta(seconds=30)  # clearance, then take-off: room on a loaded machine
+    # clearance, then take-off: room on a loaded machine (the default take-off's 30 s less the ~4 s the
+    # quick one saves)
+    start = datetime.now(timezone.utc) + timedelta(seconds=26)
     async with HubServer(hub) as srv:
         try:
             for v in vehicles:

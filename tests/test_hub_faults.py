@@ -690,7 +690,9 @@ async def test_sigkill_mid_flight_over_mocked_px4_and_fly(tmp_path):
 
     from utm4d.flight import fly
     from utm4d.hub_client import flight_link
-    from utm4d.mock_vehicle import MockVehicle, fleet_configs
+    from utm4d.mock_vehicle import MockVehicle
+
+    from quickmock import quick_fleet  # quick take-off and landing: the hub link is tested here
 
     hi, lo = crossing_pair()
     delta, t_end = 5.0, 24.0
@@ -701,10 +703,12 @@ async def test_sigkill_mid_flight_over_mocked_px4_and_fly(tmp_path):
     args = ("--delta", str(delta), "--tau", "1", "--horizon", "8", "--margin", "2", "--lost-after", "3")
     proc, url = await asyncio.to_thread(start_serve, tmp_path, port, *args)
     procs = [proc]
-    configs = fleet_configs([hi, lo], base_port=_free_udp_port(), armable_after_s=0.0, seed=3)
+    configs = quick_fleet([hi, lo], base_port=_free_udp_port(), armable_after_s=0.0, seed=3)
     configs[1].target_port = _free_udp_port()
     vehicles = [MockVehicle(c) for c in configs]
-    start = datetime.now(timezone.utc) + timedelta(seconds=30)  # clearance, then take-off: room on a loaded machine
+    # clearance, then take-off: room on a loaded machine (the default take-off's 30 s less the ~4 s the
+    # quick one saves)
+    start = datetime.now(timezone.utc) + timedelta(seconds=26)
     try:
         for v in vehicles:
             await v.start()
