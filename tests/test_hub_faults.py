@@ -724,14 +724,16 @@ async def test_sigkill_mid_flight_over_mocked_px4_and_fly(tmp_path):
             await asyncio.sleep(start.timestamp() + 2.0 - time.time())
             before = journal_rows(tmp_path / "hub.sqlite")
             procs[0].send_signal(signal.SIGKILL)
+            killed_at = time.time()
             await asyncio.to_thread(procs[0].wait, 10)
             p, _ = await asyncio.to_thread(start_serve, tmp_path, port, *args)
             procs.append(p)
+            up_at = time.time()
             async with httpx.AsyncClient(base_url=url) as http:
                 restored = (await http.get("/traffic")).json()
-            return before, restored
+            return before, restored, killed_at, up_at
 
-        (r_hi, c_hi), (r_lo, c_lo), (before, restored) = await asyncio.gather(
+        (r_hi, c_hi), (r_lo, c_lo), (before, restored, killed_at, up_at) = await asyncio.gather(
             one(hi, configs[0]), one(lo, configs[1]), kill_and_restart())
         async with httpx.AsyncClient(base_url=url) as http:
             plan_lo = (await http.get("/plans/lo")).json()
@@ -743,6 +745,9 @@ async def test_sigkill_mid_flight_over_mocked_px4_and_fly(tmp_path):
     # the restarted hub knew both flights from the journal, before they reconnected
     assert {d["id"] for d in restored["drones"]} == {"hi", "lo"}
     assert c_hi.connects >= 2 and c_lo.connects >= 2
+    # both back within the flight back-off's cap (2 s, +-20 % jitter) and a handshake of the restarted hub
+    assert all(killed_at < c.accepted_at < up_at + 2.0 * 1.2 + 1.5 for c in (c_hi, c_lo)), (
+        c_hi.accepted_at - up_at, c_lo.accepted_at - up_at)
     # it resolved the conflict: only lo revised, after the restart, before the conflict
     assert c_hi.revision == 0 and c_lo.revision >= 1
     first_swap = c_lo.revisions.get_nowait().received_at - start.timestamp()
@@ -772,3 +777,31 @@ def test_broken_tokens_file_error_never_shows_a_token(tmp_path):
         read_tokens(p)
     assert "tokens.yaml" in str(e.value) and "line" in str(e.value)
     assert "secret" not in str(e.value)
+
+
+async def test_a_flight_link_is_back_within_its_back_off_cap_of_the_hubs_return(tmp_path):
+    """A drone in flight whose hub is gone for 10 s (restart, failover) is accepted again within
+    FLIGHT_BACKOFF's cap (2 s, +-20 % jitter) of the hub's return: its retries never wait longer
+    (with HubClient's default cap of 10 s, retries at 0.5, 1.5, 3.5, 7.5, 15.5 s +-20 %, it would
+    come 2.4-8.6 s after the return)."""
+    from datetime import datetime, timedelta, timezone
+
+    from utm4d.hub_client import FLIGHT_BACKOFF, flight_link
+
+    plan = line("hi", 1, (-12, 0, 10), (12, 0, 10), 60.0)
+    start = datetime.now(timezone.utc) + timedelta(seconds=2)
+    srv = await HubServer(inproc_hub(tmp_path)).start()
+    port = srv.port
+    try:
+        async with flight_link(srv.url, plan, TOKENS["hi"], start) as hooks:
+            client = hooks["client"]
+            await srv.stop()
+            await until(lambda: not client.connected.is_set(), what="the link to drop")
+            await asyncio.sleep(10.0)
+            srv = await HubServer(inproc_hub(tmp_path), port=port).start()
+            back = time.time()
+            await until(lambda: client.accepted_at is not None and client.accepted_at > back, 15.0, "the drone back")
+            assert FLIGHT_BACKOFF[1] == 2.0 and client.backoff == FLIGHT_BACKOFF
+            assert client.accepted_at - back < 2.0 * 1.2 + 0.5, client.accepted_at - back
+    finally:
+        await srv.stop()

@@ -35,7 +35,7 @@ point minus now, s; negative = behind schedule) and ``space_error`` (m) of the l
 
 from __future__ import annotations
 
-from typing import Callable, Protocol, Sequence, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import bisect
 import math
@@ -45,6 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .generator import DEFAULT_SPACING, CurveTracker, ReferenceCurve, densify
+from .options import parse_number_options
 
 FOLLOWERS = ("carrot", "feedforward", "constant", "predictive", "trajectory")
 DEFAULT_FOLLOWER = "trajectory"
@@ -870,28 +871,6 @@ def parse_follower_options(name: str, items: list[str] | None) -> dict[str, floa
     return parse_number_options("--follower-option", items,
                                 lambda key: None if key in known else f"{name} has no option {key!r} (options: {opts})")
 
-
-def parse_number_options(flag: str, items: Sequence[str] | None,
-                         refuse: Callable[[str], str | None]) -> dict[str, float]:
-    """``NAME=VALUE`` texts of option ``flag`` as {NAME: finite number}; ``refuse(NAME)`` says why a
-    name is not taken (None: taken). ValueError naming the text (also ``utm4d sim --param``)."""
-    out: dict[str, float] = {}
-    for item in items or []:
-        key, sep, text = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ValueError(f"{flag} {item!r}: expected NAME=VALUE")
-        why = refuse(key)
-        if why is not None:
-            raise ValueError(f"{flag} {item!r}: {why}")
-        try:
-            value = float(text)
-        except ValueError:
-            raise ValueError(f"{flag} {item!r}: expected a number after '='") from None
-        if not math.isfinite(value):
-            raise ValueError(f"{flag} {item!r}: expected a finite number")
-        out[key] = value
-    return out
 
 
 def make_follower(name: str, waypoints: np.ndarray, max_speed: float, lookahead: float | None = None,

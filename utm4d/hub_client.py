@@ -147,6 +147,7 @@ class HubClient:
         self.errors: list[m.Error] = []
         self.granted: m.Accepted | None = None  # the hub's last `accepted` (rank, overrides)
         self.link_lost_at: float | None = None  # UNIX s the link to the hub went down after an acceptance
+        self.accepted_at: float | None = None  # UNIX s of the hub's last acceptance (first or on reconnecting)
         self._state: _State | None = None
         self._sent_stamp = -1.0
         self._have_epoch = asyncio.Event()
@@ -272,6 +273,7 @@ class HubClient:
             raise m.ProtocolError("state", f"expected accepted, got {reply.type}")
         period = min(self.telemetry_period, reply.telemetry_period)
         self.granted = reply
+        self.accepted_at = time.time()
         self.accepted.set()
         if self.link_lost_at is not None:
             log.warning("hub %s: link back after %.1f s: %s registered again (revision %d)", self.url,
@@ -344,9 +346,16 @@ class HubClient:
         return m.Ack(revision=msg.revision, accepted=True)
 
 
+#: s, the reconnection back-off of a drone in flight (first, cap): with the cap at 2 s a drone is
+#: monitored again within about 2 s of its hub's return (restart, failover), not up to 10 s later,
+#: longer than a cycle and its freeze window, when a conflict may be a few seconds ahead
+FLIGHT_BACKOFF = (0.5, 2.0)
+
+
 @contextlib.asynccontextmanager
 async def flight_link(hub_url: str, plan: Plan, token: str, start: Any = None,
-                      clearance_timeout: float = DEFAULT_CLEARANCE_TIMEOUT):
+                      clearance_timeout: float = DEFAULT_CLEARANCE_TIMEOUT,
+                      backoff: tuple[float, float] = FLIGHT_BACKOFF):
     """A :class:`HubClient` wired to :func:`utm4d.flight.fly`: yields its ``plan_updates`` / ``on_sample``
     once the hub has **cleared** the plan (accepted it), never before.
 
@@ -364,7 +373,7 @@ async def flight_link(hub_url: str, plan: Plan, token: str, start: Any = None,
 
     epoch = (start if start.tzinfo is not None else start.replace(tzinfo=timezone.utc)).timestamp()
     updates: asyncio.Queue[np.ndarray] = asyncio.Queue()
-    client = HubClient(hub_url, plan, token, epoch=epoch, plan_updates=updates)
+    client = HubClient(hub_url, plan, token, epoch=epoch, plan_updates=updates, backoff=backoff)
 
     def on_sample(s: Any) -> None:
         client.update(s.t, s.position, s.velocity, -float(s.time_error), getattr(s, "epoch", None))

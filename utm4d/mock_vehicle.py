@@ -32,6 +32,7 @@ import numpy as np
 import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
+from .options import parse_number_options
 from .vehicle_model import PX4Params, VehicleModel
 
 log = logging.getLogger("utm4d.sim")
@@ -135,8 +136,6 @@ def parse_params(items: Sequence[str] | None) -> tuple[PX4Params, dict[str, floa
     """``NAME=VALUE`` texts (``utm4d sim --param``) as the ``params`` and ``extra_params`` of
     :func:`fleet_configs`: any parameter the mock shows (of :class:`PX4Params` or EXTRA_PARAMS),
     ValueError naming the text."""
-    from .follower import parse_number_options
-
     def refuse(key: str) -> str | None:
         known = key in EXTRA_PARAMS or (key in PX4Params.__dataclass_fields__ and _exposed(key))
         return None if known else f"the mock has no parameter {key!r}"
