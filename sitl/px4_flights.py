@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import json
+import math
 import os
 import random
 import shutil
@@ -41,9 +42,15 @@ from utm4d.mock_vehicle import DEFAULT_HOME, plan_home  # noqa: E402
 from utm4d.plans import load_plans  # noqa: E402
 
 
+GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # 0.618...
+
+
 def boot_wait(plan: str, follower: str, k: int, span: tuple[float, float]) -> float:
     """Seconds to leave a fresh PX4 on the ground before flight ``k`` of ``plan`` / ``follower``:
-    drawn uniformly from ``span``, seeded by the flight's name (the same flight waits the same).
+    ``span``'s start plus its length times frac(u + k * 0.618...), u uniform and seeded by the plan
+    and follower (the same flight waits the same): a golden-ratio sequence, so that a cell's flights
+    are spread over the span (any two at least 0.236 of it apart for up to 4 flights, where
+    independent uniform draws land within a few seconds of each other about as often as not).
 
     Why: PX4's SIH draws all its sensor noise from C's ``rand()``, never seeded, so every boot
     replays the same noise sequence, and the EKF's velocity-estimate drift it causes is the same
@@ -51,7 +58,8 @@ def boot_wait(plan: str, follower: str, k: int, span: tuple[float, float]) -> fl
     Flights that start the same time after boot all meet the same drift: not independent samples.
     A random wait makes each flight meet a different stretch of it."""
     lo, hi = span
-    return random.Random(f"{plan}/{follower}/{k}").uniform(lo, hi) if hi > lo else float(lo)
+    u = random.Random(f"{plan}/{follower}").random()
+    return lo + (hi - lo) * ((u + k * GOLDEN) % 1.0) if hi > lo else float(lo)
 
 
 def fly_once(build: str, plan_file: Path, follower: str, out: Path, options: list[str] = (),
@@ -146,9 +154,9 @@ def main(argv=None) -> int:
                     help="PX4's .ulg logger on, each flight's log kept as OUT/<plan>_<follower>_<n>.ulg "
                          "(~8 MB per 30 s; for sitl/ulog_estimate.py, sitl/accel_error.py)")
     ap.add_argument("--boot-wait", nargs=2, type=float, default=(0.0, 60.0), metavar=("MIN", "MAX"),
-                    help="s on the ground after PX4's start before each flight, uniform in [MIN, MAX], seeded "
-                         "by the flight's name (default 0 60: SIH replays the same sensor noise on every boot, "
-                         "so flights must not all start the same time after it; 0 0 for none)")
+                    help="s on the ground after PX4's start before each flight, spread over [MIN, MAX] by a seeded "
+                         "golden-ratio sequence per plan and follower (default 0 60: SIH replays the same sensor "
+                         "noise on every boot, so flights must not all start the same time after it; 0 0: none)")
     ap.add_argument("--report", action="store_true", help="print the tables from OUT's flights")
     ap.add_argument("--plans-dir", type=Path, default=ROOT / "flightplans", help="where --report finds the plans")
     args = ap.parse_args(argv)
