@@ -221,8 +221,16 @@ def test_sih_script_runs_a_prebuilt_build_folder_and_fly_flies_it(tmp_path):
         assert doc["space_error"]["mean"] < 0.5
     finally:
         script.send_signal(signal.SIGINT)
-        out, err = script.communicate(timeout=60)
-        os.close(fd)
+        stuck = False
+        try:
+            out, err = script.communicate(timeout=60)
+        except subprocess.TimeoutExpired:  # seen once in a loaded CI dry run: not the PX4 left running
+            stuck = True
+            os.killpg(script.pid, signal.SIGTERM)
+            out, err = script.communicate(timeout=30)
+        finally:
+            os.close(fd)
+    assert not stuck, f"the script did not stop within 60 s of SIGINT (SIGTERM then did): {err[-2000:]}"
     assert f"utm4d fly PLAN --connect udpin://0.0.0.0:{14540 + n}" in out, out
     assert "stopping 1 PX4 instance(s)" in err, err
     assert px4sitl._px4_lock_free(n), "the script left its PX4 running"
