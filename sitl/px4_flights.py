@@ -49,8 +49,8 @@ def boot_wait(plan: str, follower: str, k: int, span: tuple[float, float]) -> fl
     """Seconds to leave a fresh PX4 on the ground before flight ``k`` of ``plan`` / ``follower``:
     ``span``'s start plus its length times frac(u + k * 0.618...), u uniform and seeded by the plan
     and follower (the same flight waits the same): a golden-ratio sequence, so that a cell's flights
-    are spread over the span (any two at least 0.236 of it apart for up to 4 flights, where
-    independent uniform draws land within a few seconds of each other about as often as not).
+    are spread over the span (any two of 3 flights at least 0.236 of it apart, of 4 at least 0.146;
+    3 independent uniform draws over 60 s put two within 4 s of each other in about 1 cell of 4).
 
     Why: PX4's SIH draws all its sensor noise from C's ``rand()``, never seeded, so every boot
     replays the same noise sequence, and the EKF's velocity-estimate drift it causes is the same

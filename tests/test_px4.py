@@ -204,9 +204,14 @@ def test_sih_script_runs_a_prebuilt_build_folder_and_fly_flies_it(tmp_path):
     plan_file.write_text("id: short\nmax_speed: 4.0\norigin: {lat: 37.41, lon: -6.0, alt: 0.0}\n"
                          "waypoints:\n  - {x: 0, y: 0, z: 5, t: 0}\n  - {x: 12, y: 0, z: 5, t: 6}\n")
     env = {**ENV, "UTM4D": f"{sys.executable} -m utm4d.cli", "WORK": str(tmp_path / "work")}
+    # the script as a user's shell starts it: SIGINT at its default and not blocked. A signal ignored
+    # when bash starts cannot be trapped, and in a full run this test's xdist worker has passed
+    # SIGINT on ignored or blocked (both loaded dry runs of 2026-12-21: the script never saw Ctrl-C;
+    # alone it passes); the failure message below reads the script's own signal state.
     script = subprocess.Popen(["bash", str(ROOT / "sitl" / "px4_sih_multi.sh"), "--build", str(build),
                                "--first-instance", str(n), str(plan_file)], cwd=ROOT, env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                              preexec_fn=_default_sigint)
     try:
         r = subprocess.run([sys.executable, "-m", "utm4d.cli", "fly", str(plan_file), "--connect",
                             f"udpin://127.0.0.1:{px4sitl.API_PORT_BASE + n}", "--json", "--connect-timeout", "60"],
@@ -224,16 +229,31 @@ def test_sih_script_runs_a_prebuilt_build_folder_and_fly_flies_it(tmp_path):
         stuck = False
         try:
             out, err = script.communicate(timeout=60)
-        except subprocess.TimeoutExpired:  # seen once in a loaded CI dry run: not the PX4 left running
-            stuck = True
+        except subprocess.TimeoutExpired:  # never leave its PX4 running
+            stuck = _signal_state(script.pid)
             os.killpg(script.pid, signal.SIGTERM)
             out, err = script.communicate(timeout=30)
         finally:
             os.close(fd)
-    assert not stuck, f"the script did not stop within 60 s of SIGINT (SIGTERM then did): {err[-2000:]}"
+    assert not stuck, f"the script did not stop within 60 s of SIGINT (SIGTERM then did; {stuck}): {err[-2000:]}"
     assert f"utm4d fly PLAN --connect udpin://0.0.0.0:{14540 + n}" in out, out
     assert "stopping 1 PX4 instance(s)" in err, err
     assert px4sitl._px4_lock_free(n), "the script left its PX4 running"
+
+
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT at its default disposition and unblocked."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def _signal_state(pid: int) -> str:
+    """The SigBlk / SigIgn / SigCgt masks of process ``pid`` (SIGINT is bit 2, 0x2)."""
+    try:
+        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
+    except OSError as e:
+        return f"no /proc status: {e}"
+    return " ".join(x.replace("\t", "") for x in lines if x.startswith(("SigBlk", "SigIgn", "SigCgt")))
 
 
 def _claim_waiting():
