@@ -10,7 +10,8 @@ For each pair of flown logs (``utm4d fly --log`` / ``sitl/px4_flights.py``'s CSV
 0.5 s grid of plan time (centred slope over 1 s), and the best correlation of the two drifts over
 time shifts within +-``--lag`` s (all three axes together): near 1 means the two flights met the same
 drift, shifted. Printed: per flight its most similar other flight (correlation, shift), then the
-share of pairs above 0.8. Independent drifts of 3-4 s correlation give about 0.3-0.6 here.
+share of pairs above 0.8 (19 flights of 2026-12-21 started as soon as PX4 was ready: 18 had a twin
+at 0.88-0.99, median over all pairs 0.63).
 """
 
 from __future__ import annotations

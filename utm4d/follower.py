@@ -872,7 +872,6 @@ def parse_follower_options(name: str, items: list[str] | None) -> dict[str, floa
                                 lambda key: None if key in known else f"{name} has no option {key!r} (options: {opts})")
 
 
-
 def make_follower(name: str, waypoints: np.ndarray, max_speed: float, lookahead: float | None = None,
                   **kw) -> Follower:
     """A follower by name (one of :data:`FOLLOWERS`) for ``waypoints`` (n, 4) ENU m / s."""
