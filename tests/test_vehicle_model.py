@@ -303,3 +303,17 @@ def test_carrot_on_the_model_is_within_0_7_to_1_5_of_real_px4_sitl():
     for name, ref in SITL_CARROT.items():
         for key in ("space_mean", "time_mean"):
             assert 0.7 * ref[key] <= got[name][key] <= 1.5 * ref[key], (name, key, got[name][key], ref[key])
+
+
+def test_a_jittery_vertical_setpoint_slows_the_cruise_as_on_px4():
+    """PX4's horizontal anti-windup runs only while the produced acceleration falls short of the
+    wanted one, and thrust below hover shortens it: a vertical setpoint that alternates +-0.5 m/s
+    (a follower reacting to noise) bleeds the horizontal trim one way. On PX4 SITL
+    (sitl/px4_cruise_steps.py) the 3.5 m/s cruise was 0.19-0.38 m/s slower; without the coupling
+    the model did not slow at all."""
+    from utm4d.calibration import SITL_FIGURES, jitter_cruise
+
+    steady, jittered = jitter_cruise(QUIET, 0.0), jitter_cruise(QUIET, 0.5)
+    lo, hi, _ = SITL_FIGURES["xy_jitter_drop"]
+    assert lo <= steady - jittered <= hi, (steady, jittered)
+    assert steady == pytest.approx(3.22, abs=0.1)  # PX4: 3.17, 3.27

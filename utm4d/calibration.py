@@ -15,7 +15,7 @@ import numpy as np
 
 from .plans import load_plans
 from .tracking import metrics, simulate
-from .vehicle_model import PX4Params, response_lag, step_metrics, step_response
+from .vehicle_model import PX4Params, VehicleModel, response_lag, step_metrics, step_response
 
 #: PX4 SITL (SIH quad, default parameters, MAVSDK offboard velocity-NED steps) figures the default
 #: model is calibrated to: name -> (low, high, what it is). Measured on the prebuilt SIH build on
@@ -35,6 +35,9 @@ SITL_FIGURES: dict[str, tuple[float, float, str]] = {
     "lowdrag_overshoot": (0.02, 0.09, "fraction (issue 3)"),
     "xy_lag": (0.5, 0.7, "s, velocity behind a smooth random command, horizontal (issue 3)"),
     "z_lag": (0.12, 0.35, "s, same, vertical (issue 3: 0.25-0.35; today's faster z steps: less)"),
+    "xy_jitter_drop": (0.15, 0.4, "m/s, 3.5 m/s east for 10 s from hover: how much slower over its last "
+                       "3 s with the vertical setpoint alternating +-0.5 m/s every 50 ms (2026-12-21, "
+                       "sitl/px4_cruise_steps.py, 2 runs each: 3.17 / 3.27 steady, 2.98 / 2.89 jittered)"),
 }
 
 
@@ -53,7 +56,23 @@ def calibration_report(params: PX4Params | None = None) -> dict[str, float]:
         "lowdrag_t63": lo["t63"], "lowdrag_t90": lo["t90"], "lowdrag_overshoot": lo["overshoot"],
         "xy_lag": float(np.median([response_lag("x", 30.0, par, seed=s) for s in range(3)])),
         "z_lag": float(np.median([response_lag("z", 30.0, par, seed=s) for s in range(3)])),
+        "xy_jitter_drop": jitter_cruise(par, 0.0) - jitter_cruise(par, 0.5),
     }
+
+
+def jitter_cruise(params: PX4Params, jitter: float, speed: float = 3.5, duration: float = 10.0) -> float:
+    """Mean east speed (m/s) over the last 3 s of ``duration`` s at ``speed`` m/s east from hover,
+    the vertical setpoint alternating +-``jitter`` m/s every 50 ms (noise off): what
+    ``sitl/px4_cruise_steps.py --jitter`` flies on PX4."""
+    par = replace(params, DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0, HOLD_DRIFT_XY=0.0, HOLD_DRIFT_Z=0.0,
+                  EKF_VEL_BIAS_E=0.0, EKF_VEL_BIAS_N=0.0, EKF_VEL_BIAS_Z=0.0)
+    m = VehicleModel(par, position=(0.0, 0.0, 10.0), seed=0)
+    n = int(round(duration / 0.05))
+    v = np.empty(n)
+    for k in range(n):
+        m.step(0.05, velocity_sp=np.array([speed, 0.0, jitter if k % 2 else -jitter]))
+        v[k] = m.velocity[0]
+    return float(np.mean(v[-int(round(3.0 / 0.05)):]))
 
 
 #: A plain carrot chaser on real PX4 SITL (the prebuilt SIH build, default parameters; look-ahead

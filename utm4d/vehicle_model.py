@@ -8,7 +8,8 @@ stage named after what PX4 (mc_pos_control) or its SIH simulator does:
       --speed limits (MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/_DN)--> velocity PID (MPC_*_VEL_P/I/D_ACC)
       on a latent velocity estimate --acc limits (tilt MPC_TILTMAX_AIR, MPC_ACC_UP/DOWN_MAX; and
       MPC_ACC_HOR_MAX under position control) + jerk limit (MPC_JERK_MAX under position control,
-      the attitude rate MC_ROLLRATE_MAX offboard), tracking anti-windup--> attitude / thrust lag
+      the attitude rate MC_ROLLRATE_MAX offboard), tracking anti-windup (horizontally against the
+      acceleration the thrust produces: a thrust below hover shortens it)--> attitude / thrust lag
       --> rigid body: linear drag SIH_KDV/SIH_MASS against the air (mean wind + gusts)
       + a random disturbance acceleration --> ground at z = 0.
 
@@ -389,9 +390,21 @@ class VehicleModel:
         # anti-windup: the integrator sees the error the capped P part stands for, minus PX4's
         # tracking term (ARW_GAIN / P) * the acceleration the tilt/thrust and jerk limits cut off;
         # the trim stays within the limits
+        # Horizontally PX4 compares the desired acceleration with the one its thrust produces,
+        # tilt times collective thrust: (1 + a_up / g) times the tilt's share, since with the
+        # vertical acceleration decoupled from the tilt (MPC_ACC_DECOUPLE) a thrust below hover
+        # (a_up < 0) also cuts the horizontal acceleration. It winds back only when the produced
+        # one is the smaller (PositionControl::_velocityControl), so a jittery vertical setpoint
+        # bleeds the horizontal trim one way: a cruise below the setpoint (PX4 SITL, 3.5 m/s with
+        # +-0.5 m/s vertical jitter: 0.19-0.38 m/s slower, sitl/px4_cruise_steps.py; `predictive`
+        # sends such jitter).
+        lift = 1.0 + asp[2] / G
+        prod = (asp[0] * lift, asp[1] * lift)
+        short = math.hypot(cap[0], cap[1]) > math.hypot(prod[0], prod[1])
+        cut = (cap[0] - prod[0] if short else 0.0, cap[1] - prod[1] if short else 0.0, cap[2] - asp[2])
         arw = (par.ARW_GAIN_XY, par.ARW_GAIN_XY, par.ARW_GAIN_Z)
         for i in range(3):
-            vi[i] += ki[i] * (err[i] - ((acc_des[i] - cap[i]) + arw[i] * (cap[i] - asp[i])) / kp[i]) * h
+            vi[i] += ki[i] * (err[i] - ((acc_des[i] - cap[i]) + arw[i] * cut[i]) / kp[i]) * h
         n = math.hypot(vi[0], vi[1])
         if n > a_tilt:
             vi[0], vi[1] = vi[0] * a_tilt / n, vi[1] * a_tilt / n
@@ -410,7 +423,9 @@ class VehicleModel:
         # rigid body: thrust/tilt acceleration + linear drag against the air (SIH) + disturbance
         k = par.SIH_KDV / par.SIH_MASS
         w = self.wind_mean
-        vdot = [acc[i] - k * (vel[i] - w[i] - gu[i]) + dr[i] for i in range(3)]
+        lift = 1.0 + acc[2] / G  # thrust along the tilted body axis: the vertical share scales the horizontal
+        vdot = [acc[0] * lift - k * (vel[0] - w[0] - gu[0]) + dr[0], acc[1] * lift - k * (vel[1] - w[1] - gu[1]) + dr[1],
+                acc[2] - k * (vel[2] - w[2] - gu[2]) + dr[2]]
         if ground and acc[2] <= 0.0:  # landed: only thrust above hover lifts it off (not gusts)
             vdot = [0.0, 0.0, 0.0]
         self._vdot = vdot
