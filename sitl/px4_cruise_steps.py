@@ -136,7 +136,13 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="every run's log and figures")
     ap.add_argument("--from-json", type=Path, nargs="+", default=None,
                     help="no flight: the runs saved by --json, the model's column recomputed (today's model)")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                    help="a utm4d.vehicle_model.PX4Params field set for the model's column (to try a value)")
     args = ap.parse_args(argv)
+    try:
+        params = replace(PX4Params(), **{k: float(v) for k, v in (p.split("=", 1) for p in args.param)})
+    except (TypeError, ValueError) as e:
+        ap.error(f"--param: {e}")
     if args.from_json:
         saved = [(np.array(r["log"]), {k: tuple(v) for k, v in r["marks"].items()})
                  for f in args.from_json for r in json.loads(f.read_text())]
@@ -148,10 +154,15 @@ def main(argv=None) -> int:
     for log, marks in saved:
         t = log[:, 0]
         runs.append({"log": log.tolist(), "marks": marks, "px4": figures(t, log[:, 1:4], log, marks),
-                     "model": figures(t, model_replay(log), log, marks)})
+                     "model": figures(t, model_replay(log, params), log, marks)})
     print(f"{'figure':18s} " + "  ".join(f"PX4 #{k}  model" for k in range(len(runs))))
     for key in runs[0]["px4"]:
         print(f"{key:18s} " + "  ".join(f"{r['px4'][key]:6.3f} {r['model'][key]:6.3f}" for r in runs))
+    keys = [f"{n}_{k}" for n in STEPS for k in ("dead_time", "t63")]
+    px4 = np.array([[r["px4"][k] for k in keys] for r in runs]).mean(axis=0)
+    model = np.array([[r["model"][k] for k in keys] for r in runs]).mean(axis=0)
+    print(f"model vs PX4 (means over the runs), dead times and 63 % times: relative rms "
+          f"{float(np.sqrt(np.mean(((model - px4) / px4) ** 2))):.2f}")
     if args.json and not args.from_json:
         args.json.write_text(json.dumps(runs) + "\n")
     return 0
