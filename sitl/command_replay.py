@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,10 +25,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from utm4d.vehicle_model import PX4Params, VehicleModel  # noqa: E402
+from utm4d.vehicle_model import PX4Params, VehicleModel, quiet  # noqa: E402
 
-QUIET = dict(DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0, HOLD_DRIFT_XY=0.0, HOLD_DRIFT_Z=0.0,
-             EKF_VEL_BIAS_E=0.0, EKF_VEL_BIAS_N=0.0, EKF_VEL_BIAS_Z=0.0)
 BINS = {"jitter < 0.1": lambda j, s: j < 0.1, "jitter 0.1-0.3": lambda j, s: (j >= 0.1) & (j < 0.3),
         "jitter > 0.3": lambda j, s: j >= 0.3, "speed < 3": lambda j, s: s < 3.0,
         "speed 3-3.9": lambda j, s: (s >= 3.0) & (s < 3.9), "speed >= 3.9": lambda j, s: s >= 3.9}
@@ -38,7 +35,7 @@ BINS = {"jitter < 0.1": lambda j, s: j < 0.1, "jitter 0.1-0.3": lambda j, s: (j 
 def replay(csv: Path, params: PX4Params | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(t s, PX4 velocity, model velocity, command), ENU m/s, one row per log line."""
     a = np.genfromtxt(csv, delimiter=",", names=True)
-    m = VehicleModel(replace(params or PX4Params(), **QUIET), position=(a["x"][0], a["y"][0], a["z"][0]), seed=0)
+    m = VehicleModel(quiet(params or PX4Params()), position=(a["x"][0], a["y"][0], a["z"][0]), seed=0)
     m.velocity = np.array([a["vx"][0], a["vy"][0], a["vz"][0]])
     cmd = np.c_[a["cmd_vx"], a["cmd_vy"], a["cmd_vz"]]
     model = np.empty_like(cmd)

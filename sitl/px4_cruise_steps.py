@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 from utm4d import px4sitl  # noqa: E402
 from utm4d.vehicle_link import VehicleLink  # noqa: E402
-from utm4d.vehicle_model import PX4Params, VehicleModel, step_metrics  # noqa: E402
+from utm4d.vehicle_model import PX4Params, VehicleModel, quiet, step_metrics  # noqa: E402
 
 RATE = 20.0  # Hz
 STEPS = ("go", "brake", "turn")
@@ -93,9 +93,7 @@ async def fly(build: str, speed: float, jitter: float = 0.0) -> tuple[np.ndarray
 
 def model_replay(log: np.ndarray, params: PX4Params | None = None) -> np.ndarray:
     """The model's velocity (NED m/s, noise off) under the logged commands, from rest at 10 m."""
-    par = replace(params or PX4Params(), DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0, HOLD_DRIFT_XY=0.0,
-                  HOLD_DRIFT_Z=0.0, EKF_VEL_BIAS_E=0.0, EKF_VEL_BIAS_N=0.0, EKF_VEL_BIAS_Z=0.0)
-    m = VehicleModel(par, position=(0.0, 0.0, 10.0), seed=0)
+    m = VehicleModel(quiet(params or PX4Params()), position=(0.0, 0.0, 10.0), seed=0)
     out = np.empty((len(log), 3))
     for i, row in enumerate(log):
         v = m.velocity

@@ -6,11 +6,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from utm4d.vehicle_model import (PX4Params, VehicleModel, response_lag, step_metrics,
+from utm4d.vehicle_model import (PX4Params, VehicleModel, quiet, response_lag, step_metrics,
                                  step_response)
 
-QUIET = replace(PX4Params(), DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0, HOLD_DRIFT_XY=0.0, HOLD_DRIFT_Z=0.0,
-                EKF_VEL_BIAS_E=0.0, EKF_VEL_BIAS_N=0.0, EKF_VEL_BIAS_Z=0.0)
+QUIET = quiet(PX4Params())
 
 
 def test_defaults_are_px4_defaults():

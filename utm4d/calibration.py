@@ -15,7 +15,7 @@ import numpy as np
 
 from .plans import load_plans
 from .tracking import metrics, simulate
-from .vehicle_model import PX4Params, VehicleModel, response_lag, step_metrics, step_response
+from .vehicle_model import PX4Params, VehicleModel, quiet, response_lag, step_metrics, step_response
 
 #: PX4 SITL (SIH quad, default parameters, MAVSDK offboard velocity-NED steps) figures the default
 #: model is calibrated to: name -> (low, high, what it is). Measured on the prebuilt SIH build on
@@ -64,9 +64,7 @@ def jitter_cruise(params: PX4Params, jitter: float, speed: float = 3.5, duration
     """Mean east speed (m/s) over the last 3 s of ``duration`` s at ``speed`` m/s east from hover,
     the vertical setpoint alternating +-``jitter`` m/s every 50 ms (noise off): what
     ``sitl/px4_cruise_steps.py --jitter`` flies on PX4."""
-    par = replace(params, DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0, HOLD_DRIFT_XY=0.0, HOLD_DRIFT_Z=0.0,
-                  EKF_VEL_BIAS_E=0.0, EKF_VEL_BIAS_N=0.0, EKF_VEL_BIAS_Z=0.0)
-    m = VehicleModel(par, position=(0.0, 0.0, 10.0), seed=0)
+    m = VehicleModel(quiet(params), position=(0.0, 0.0, 10.0), seed=0)
     n = int(round(duration / 0.05))
     v = np.empty(n)
     for k in range(n):

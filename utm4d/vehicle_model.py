@@ -454,6 +454,13 @@ def _latest(buf: deque, t: float) -> tuple:
 
 
 # ---------------------------------------------------------------- characterisation
+def quiet(params: PX4Params) -> PX4Params:
+    """``params`` with the random terms off (disturbance, hold wander, EKF velocity drift): for
+    step and replay tests, which compare the deterministic response."""
+    return replace(params, DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0, HOLD_DRIFT_XY=0.0, HOLD_DRIFT_Z=0.0,
+                   EKF_VEL_BIAS_E=0.0, EKF_VEL_BIAS_N=0.0, EKF_VEL_BIAS_Z=0.0)
+
+
 def step_response(axis: str, amplitude: float, duration: float, params: PX4Params | None = None,
                   *, dt: float = 0.005, seed: int | None = 0, drift: bool = False,
                   wind_mps: float = 0.0, altitude: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
@@ -463,8 +470,7 @@ def step_response(axis: str, amplitude: float, duration: float, params: PX4Param
     idx = {"x": 0, "y": 1, "z": 2}[axis]
     par = params or PX4Params()
     if not drift:
-        par = replace(par, DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0, HOLD_DRIFT_XY=0.0, HOLD_DRIFT_Z=0.0,
-                      EKF_VEL_BIAS_E=0.0, EKF_VEL_BIAS_N=0.0, EKF_VEL_BIAS_Z=0.0)
+        par = quiet(par)
     m = VehicleModel(par, position=(0.0, 0.0, altitude), seed=seed, wind_mps=wind_mps)
     m.advance(2.0)  # settle in hover
     t0 = m.time
@@ -503,8 +509,7 @@ def response_lag(axis: str, duration: float = 60.0, params: PX4Params | None = N
     band-limited random signal (Ornstein-Uhlenbeck, 2 s correlation; std 1.5 m/s horizontally,
     0.7 m/s vertically), like what a trajectory follower sends; hover disturbances off."""
     idx = {"x": 0, "y": 1, "z": 2}[axis]
-    par = replace(params or PX4Params(), DRIFT_ACC_XY=0.0, DRIFT_ACC_Z=0.0, HOLD_DRIFT_XY=0.0,
-                  HOLD_DRIFT_Z=0.0, EKF_VEL_BIAS_E=0.0, EKF_VEL_BIAS_N=0.0, EKF_VEL_BIAS_Z=0.0)
+    par = quiet(params or PX4Params())
     rng = np.random.default_rng(seed)
     m = VehicleModel(par, position=(0.0, 0.0, 100.0), seed=seed)
     n = int(round(duration / dt))
