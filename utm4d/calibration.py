@@ -75,13 +75,15 @@ def jitter_cruise(params: PX4Params, jitter: float, speed: float = 3.5, duration
 
 #: A plain carrot chaser on real PX4 SITL (the prebuilt SIH build, default parameters; look-ahead
 #: 1.5 m, 20 Hz, linear curve), errors over the plan's duration (m, s), the mean of 3 flights each on
-#: 2026-12-15 (``python sitl/px4_flights.py --followers carrot --flights 3 PLAN``; issue 3's single
-#: runs were 0.117 / 0.566 / 0.065 / 0.555 and 0.206 / 1.239 / 0.144 / 0.682). A second check of the
-#: calibration, independent of the step figures: it commands up to max speed from a hold at the
-#: first waypoint. plan file (flightplans/) -> figure -> SITL value
+#: 2026-12-21, each fresh PX4 waiting 0-60 s on the ground first so the flights meet different
+#: stretches of SIH's replayed sensor noise (``taskset -c 0 python sitl/px4_flights.py --followers
+#: carrot --flights 3 PLAN``; single flights: space 0.101-0.116, time 0.077-0.395: one caught up slowly
+#: from the hold; 2026-12-15 without the waits: 0.129 / 0.539 / 0.146 / 0.693 and 0.157 / 1.01 /
+#: 0.179 / 0.738). A second check of the calibration, independent of the step figures: it commands
+#: up to max speed from a hold at the first waypoint. plan file (flightplans/) -> figure -> SITL value
 SITL_CARROT: dict[str, dict[str, float]] = {
-    "single.yaml": {"space_mean": 0.129, "space_max": 0.539, "time_mean": 0.146, "time_max": 0.693},
-    "turn_climb.yaml": {"space_mean": 0.157, "space_max": 1.01, "time_mean": 0.179, "time_max": 0.738},
+    "single.yaml": {"space_mean": 0.108, "space_max": 0.479, "time_mean": 0.192, "time_max": 0.844},
+    "turn_climb.yaml": {"space_mean": 0.179, "space_max": 1.212, "time_mean": 0.144, "time_max": 0.621},
 }
 
 
