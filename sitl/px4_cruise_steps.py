@@ -26,7 +26,6 @@ import asyncio
 import json
 import os
 import sys
-import tempfile
 from dataclasses import replace
 from pathlib import Path
 
@@ -35,9 +34,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from utm4d import px4sitl  # noqa: E402
-from utm4d.vehicle_link import VehicleLink  # noqa: E402
 from utm4d.vehicle_model import PX4Params, VehicleModel, quiet, step_metrics  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "sitl"))
+from px4_steps import offboard_at_10m  # noqa: E402
 
 RATE = 20.0  # Hz
 STEPS = ("go", "brake", "turn")
@@ -55,39 +55,25 @@ def phases(speed: float, jitter: float = 0.0) -> list[tuple[tuple[float, float, 
 
 async def fly(build: str, speed: float, jitter: float = 0.0) -> tuple[np.ndarray, dict[str, tuple[int, int]]]:
     """Rows (t s, vN, vE, vD telemetry, cN, cE, cD command) and each step's row range."""
-    with tempfile.TemporaryDirectory(prefix="utm4d-px4-cruise-") as tmp:
-        inst = await asyncio.to_thread(px4sitl.start, build, run_root=Path(tmp))
-        try:
-            link = VehicleLink(inst.url, name="cruise-steps")
-            try:
-                await link.connect(60.0)
-                await link.arm()
-                await link.takeoff(10.0)
-                await link.start_offboard_position(link.telemetry.position_ned.copy())
-                loop = asyncio.get_running_loop()
-                log: list = []
-                marks: dict[str, tuple[int, int]] = {}
-                t0 = loop.time()
-                tick = t0
-                for v, dur, name in phases(speed, jitter):
-                    i0 = len(log)
-                    end = tick + dur
-                    sign = 1.0
-                    while tick < end - 1e-9:
-                        sp = (v[0], v[1], sign * v[2] if name == "jitter" else v[2])
-                        sign = -sign
-                        await link.set_velocity_ned(np.asarray(sp, float))
-                        log.append((loop.time() - t0, *link.telemetry.velocity_ned, *sp))
-                        tick += 1.0 / RATE
-                        await asyncio.sleep(max(0.0, tick - loop.time()))
-                    if name:
-                        marks[name] = (i0, len(log))
-                await link.hold()
-                await link.land()
-            finally:
-                await link.close()
-        finally:
-            await asyncio.to_thread(inst.stop)
+    async with offboard_at_10m(build, "cruise-steps") as link:
+        loop = asyncio.get_running_loop()
+        log: list = []
+        marks: dict[str, tuple[int, int]] = {}
+        t0 = loop.time()
+        tick = t0
+        for v, dur, name in phases(speed, jitter):
+            i0 = len(log)
+            end = tick + dur
+            sign = 1.0
+            while tick < end - 1e-9:
+                sp = (v[0], v[1], sign * v[2] if name == "jitter" else v[2])
+                sign = -sign
+                await link.set_velocity_ned(np.asarray(sp, float))
+                log.append((loop.time() - t0, *link.telemetry.velocity_ned, *sp))
+                tick += 1.0 / RATE
+                await asyncio.sleep(max(0.0, tick - loop.time()))
+            if name:
+                marks[name] = (i0, len(log))
     return np.array(log), marks
 
 

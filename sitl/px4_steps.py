@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
 import sys
@@ -44,35 +45,43 @@ async def _hold_velocity(link: VehicleLink, v_ned, duration: float, log: list, t
         await asyncio.sleep(1.0 / RATE)
 
 
-async def one_run(build: str) -> dict[str, float]:
-    with tempfile.TemporaryDirectory(prefix="utm4d-px4-steps-") as tmp:
+@contextlib.asynccontextmanager
+async def offboard_at_10m(build: str, name: str):
+    """A fresh PX4 SITL instance, armed, taken off to 10 m and in offboard holding there: yields
+    its VehicleLink; on the way out it holds, lands, and the instance is stopped."""
+    with tempfile.TemporaryDirectory(prefix=f"utm4d-px4-{name}-") as tmp:
         inst = await asyncio.to_thread(px4sitl.start, build, run_root=Path(tmp))
         try:
-            link = VehicleLink(inst.url, name="steps")
+            link = VehicleLink(inst.url, name=name)
             try:
                 await link.connect(60.0)
                 await link.arm()
                 await link.takeoff(10.0)
                 await link.start_offboard_position(link.telemetry.position_ned.copy())
-                loop = asyncio.get_running_loop()
-                log: list = []
-                t0 = loop.time()
-                phases = [((0, 0, 0), 4.0, None), ((0, 2.0, 0), 5.0, "xy"), ((0, 0, 0), 5.0, None),
-                          ((0, 0, -1.0), 3.0, "up"), ((0, 0, 0), 4.0, None), ((0, 0, 1.0), 3.0, "down"),
-                          ((0, 0, 0), 3.0, None)]
-                marks = {}
-                for v, dur, name in phases:
-                    if name:
-                        marks[name] = (len(log), loop.time() - t0)
-                    await _hold_velocity(link, v, dur, log, t0)
-                    if name:
-                        marks[name] = (*marks[name], len(log))
+                yield link
                 await link.hold()
                 await link.land()
             finally:
                 await link.close()
         finally:
             await asyncio.to_thread(inst.stop)
+
+
+async def one_run(build: str) -> dict[str, float]:
+    async with offboard_at_10m(build, "steps") as link:
+        loop = asyncio.get_running_loop()
+        log: list = []
+        t0 = loop.time()
+        phases = [((0, 0, 0), 4.0, None), ((0, 2.0, 0), 5.0, "xy"), ((0, 0, 0), 5.0, None),
+                  ((0, 0, -1.0), 3.0, "up"), ((0, 0, 0), 4.0, None), ((0, 0, 1.0), 3.0, "down"),
+                  ((0, 0, 0), 3.0, None)]
+        marks = {}
+        for v, dur, name in phases:
+            if name:
+                marks[name] = (len(log), loop.time() - t0)
+            await _hold_velocity(link, v, dur, log, t0)
+            if name:
+                marks[name] = (*marks[name], len(log))
     a = np.array(log)
     out = {}
     for name, axis, amp in (("xy", 2, 2.0), ("up", 3, -1.0), ("down", 3, 1.0)):  # NED columns: 1 N, 2 E, 3 D
