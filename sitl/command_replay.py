@@ -11,7 +11,7 @@ PX4's velocity includes its estimate's drift (a few tenths of m/s, zero-mean ove
 only the means over many flights say something. Not for ``trajectory`` flights: their position
 setpoints are not in the CSV. (2026-12-21, docs/sitl.md section 8: on 18 ``predictive`` flights the
 model was +0.26 m/s fast where the command jittered more than 0.3 m/s per setpoint, +0.11 with the
-anti-windup against the produced thrust; on 13 ``carrot`` flights' smooth commands +0.07 / +0.05.)
+anti-windup against the produced thrust; on 18 ``carrot`` flights' smooth commands +0.07 / +0.05.)
 """
 
 from __future__ import annotations

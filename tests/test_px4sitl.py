@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from utm4d import px4sitl
@@ -86,7 +87,8 @@ def test_instance_numbers_are_claimed_once_each(tmp_path, monkeypatch):
     assert n == 3
 
 
-@pytest.mark.parametrize("tool", ["px4_flights.py", "px4_steps.py", "ulog_estimate.py"])
+@pytest.mark.parametrize("tool", ["px4_flights.py", "px4_steps.py", "px4_cruise_steps.py", "command_replay.py",
+                                  "ulog_estimate.py"])
 def test_sitl_python_tools_have_a_command_line(tool):
     r = subprocess.run([sys.executable, str(ROOT / "sitl" / tool), "--help"], capture_output=True, text=True,
                        timeout=60)
@@ -97,3 +99,30 @@ def test_px4_flights_report_of_no_flights_is_the_header(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "sitl" / "px4_flights.py"), "--report", "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.startswith("| plan | follower | flights |"), r.stderr
+
+
+def test_command_replay_finds_no_bias_on_a_log_the_model_flew_itself(tmp_path):
+    """sitl/command_replay.py on a log whose 'PX4' velocity is the noise-free model's own response to
+    its commands: the model - PX4 velocity along the command is about 0 in every bin; with the model's
+    response slowed (twice the drag) the same log shows the model faster than it."""
+    from dataclasses import replace
+
+    from utm4d.vehicle_model import PX4Params, VehicleModel, quiet
+
+    m = VehicleModel(quiet(replace(PX4Params(), SIH_KDV=2.0)), position=(0.0, 0.0, 10.0), seed=0)
+    rows = []
+    for k in range(400):  # 20 s at 20 Hz: speed changes and a jittery stretch
+        t = 0.05 * k
+        cmd = np.array([3.5 if t < 8 else 1.5, 0.5 * (-1) ** k if 10 < t < 15 else 0.0, 0.0])
+        rows.append((t, *m.position, *m.velocity, *cmd))
+        m.step(0.05, velocity_sp=cmd)
+    log = tmp_path / "x_carrot_0.csv"
+    np.savetxt(log, np.array(rows), delimiter=",", header="t,x,y,z,vx,vy,vz,cmd_vx,cmd_vy,cmd_vz", comments="",
+               fmt="%.6f")
+    sys.path.insert(0, str(ROOT / "sitl"))
+    from command_replay import along_bias
+
+    same = along_bias([log], quiet(replace(PX4Params(), SIH_KDV=2.0)))
+    assert all(abs(b) < 0.01 for b, n in same.values() if n), same  # the CSV's rounded times shift a step by a substep
+    faster = along_bias([log])  # the default model: half the drag, so faster than the 'PX4' of the log
+    assert faster["speed 3-3.9"][0] > 0.2 and faster["speed 3-3.9"][1] > 50, faster
