@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from utm4d.vehicle_model import PX4Params, VehicleModel, quiet  # noqa: E402
+from utm4d.vehicle_model import PX4Params, replay_commands  # noqa: E402
 
 BINS = {"jitter < 0.1": lambda j, s: j < 0.1, "jitter 0.1-0.3": lambda j, s: (j >= 0.1) & (j < 0.3),
         "jitter > 0.3": lambda j, s: j >= 0.3, "speed < 3": lambda j, s: s < 3.0,
@@ -35,15 +35,10 @@ BINS = {"jitter < 0.1": lambda j, s: j < 0.1, "jitter 0.1-0.3": lambda j, s: (j 
 def replay(csv: Path, params: PX4Params | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(t s, PX4 velocity, model velocity, command), ENU m/s, one row per log line."""
     a = np.genfromtxt(csv, delimiter=",", names=True)
-    m = VehicleModel(quiet(params or PX4Params()), position=(a["x"][0], a["y"][0], a["z"][0]), seed=0)
-    m.velocity = np.array([a["vx"][0], a["vy"][0], a["vz"][0]])
+    px4 = np.c_[a["vx"], a["vy"], a["vz"]]
     cmd = np.c_[a["cmd_vx"], a["cmd_vy"], a["cmd_vz"]]
-    model = np.empty_like(cmd)
-    for i in range(len(a)):
-        model[i] = m.velocity
-        if i + 1 < len(a):
-            m.step(float(a["t"][i + 1] - a["t"][i]), velocity_sp=cmd[i])
-    return a["t"], np.c_[a["vx"], a["vy"], a["vz"]], model, cmd
+    model = replay_commands(a["t"], cmd, params, position=(a["x"][0], a["y"][0], a["z"][0]), velocity=px4[0])
+    return a["t"], px4, model, cmd
 
 
 def along_bias(csvs: list[Path], params: PX4Params | None = None) -> dict[str, tuple[float, int]]:

@@ -34,7 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from utm4d.vehicle_model import PX4Params, VehicleModel, quiet, step_metrics  # noqa: E402
+from utm4d.vehicle_model import PX4Params, replay_commands, step_metrics  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "sitl"))
 from px4_steps import offboard_at_10m  # noqa: E402
@@ -79,15 +79,9 @@ async def fly(build: str, speed: float, jitter: float = 0.0) -> tuple[np.ndarray
 
 def model_replay(log: np.ndarray, params: PX4Params | None = None) -> np.ndarray:
     """The model's velocity (NED m/s, noise off) under the logged commands, from rest at 10 m."""
-    m = VehicleModel(quiet(params or PX4Params()), position=(0.0, 0.0, 10.0), seed=0)
-    out = np.empty((len(log), 3))
-    for i, row in enumerate(log):
-        v = m.velocity
-        out[i] = (v[1], v[0], -v[2])  # ENU -> NED
-        if i + 1 < len(log):
-            c = row[4:7]
-            m.step(float(log[i + 1, 0] - row[0]), velocity_sp=np.array([c[1], c[0], -c[2]]))
-    return out
+    c = log[:, 4:7]
+    v = replay_commands(log[:, 0], np.c_[c[:, 1], c[:, 0], -c[:, 2]], params)  # NED -> ENU and back
+    return np.c_[v[:, 1], v[:, 0], -v[:, 2]]
 
 
 def figures(t: np.ndarray, v_ned: np.ndarray, log: np.ndarray, marks) -> dict[str, float]:

@@ -461,6 +461,21 @@ def quiet(params: PX4Params) -> PX4Params:
                    EKF_VEL_BIAS_E=0.0, EKF_VEL_BIAS_N=0.0, EKF_VEL_BIAS_Z=0.0)
 
 
+def replay_commands(t: np.ndarray, velocity_sp: np.ndarray, params: PX4Params | None = None, *,
+                    position=(0.0, 0.0, 10.0), velocity=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """The model's true velocity (ENU m/s, noise off) at each time ``t`` (s, n) under the velocity
+    setpoints ``velocity_sp`` (ENU m/s, (n, 3)), setpoint i held from t[i] to t[i+1]: a flown
+    command log replayed open loop from the given start state."""
+    m = VehicleModel(quiet(params or PX4Params()), position=tuple(position), seed=0)
+    m.velocity = np.asarray(velocity, float).copy()
+    out = np.empty((len(t), 3))
+    for i in range(len(t)):
+        out[i] = m.velocity
+        if i + 1 < len(t):
+            m.step(float(t[i + 1] - t[i]), velocity_sp=velocity_sp[i])
+    return out
+
+
 def step_response(axis: str, amplitude: float, duration: float, params: PX4Params | None = None,
                   *, dt: float = 0.005, seed: int | None = 0, drift: bool = False,
                   wind_mps: float = 0.0, altitude: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
