@@ -93,6 +93,17 @@ def flown_min_distance(a: SimDrone, b: SimDrone) -> float:
     return float(np.linalg.norm(la[both, 1:] - pb, axis=1).min())
 
 
+def converging(drone_id: str, priority: int, point, bearing_deg: float, cross_t: float, speed: float = 5.0) -> Plan:
+    """A straight line through ``point`` at plan time ``cross_t``, arriving from ``bearing_deg`` (deg
+    from east, counter-clockwise), at ``speed`` m/s, 20 m up, 10 s beyond the point."""
+    u = np.array([np.cos(np.radians(bearing_deg)), np.sin(np.radians(bearing_deg))])
+    p = np.asarray(point, float)
+    t = np.arange(0.0, cross_t + 10.0 + 1e-9, 1.0)
+    xy = p[None, :] + u[None, :] * speed * (cross_t - t)[:, None]
+    wp = np.column_stack([xy, np.full(t.shape, 20.0), t])
+    return plan_from_dict({"id": drone_id, "priority": priority, "max_speed": 12.0, "waypoints": wp.tolist()})
+
+
 def stop_processes(procs: list[subprocess.Popen]) -> None:
     """SIGINT every process still running, then kill what does not exit within 20 s."""
     for p in procs:

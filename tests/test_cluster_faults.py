@@ -14,15 +14,13 @@ import time
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
 
 from utm4d.cluster.launcher import free_port
 from utm4d.cluster.tiles import preferred_owner, tile_of
 from utm4d.hub_client import HubClient
-from utm4d.plans import Plan, plan_from_dict
 
-from hubsim import SimDrone, flown_min_distance, stop_processes
+from hubsim import SimDrone, converging, flown_min_distance, stop_processes
 
 DELTA, TAU, HORIZON, TILE = 10.0, 1.0, 12.0, 200.0
 TOKENS = {"top": "token-of-top-0123456789", "mid": "token-of-mid-0123456789", "low": "token-of-low-0123456789"}
@@ -41,17 +39,6 @@ def border_point(members=("m0", "m1")) -> tuple[float, float]:
         if preferred_owner((-1, j), list(members)) != preferred_owner((0, j), list(members)):
             return 0.0, (j + 0.5) * TILE
     raise AssertionError("no split border")
-
-
-def converging(drone_id: str, priority: int, point, bearing_deg: float, cross_t: float, speed: float = 5.0) -> Plan:
-    """A straight line through ``point`` at plan time ``cross_t``, arriving from ``bearing_deg`` (deg
-    from east, counter-clockwise), at ``speed`` m/s, 20 m up, 10 s beyond the point."""
-    u = np.array([np.cos(np.radians(bearing_deg)), np.sin(np.radians(bearing_deg))])
-    p = np.asarray(point, float)
-    t = np.arange(0.0, cross_t + 10.0 + 1e-9, 1.0)
-    xy = p[None, :] + u[None, :] * speed * (cross_t - t)[:, None]
-    wp = np.column_stack([xy, np.full(t.shape, 20.0), t])
-    return plan_from_dict({"id": drone_id, "priority": priority, "max_speed": 12.0, "waypoints": wp.tolist()})
 
 
 def start_cluster(tmp_path: Path, port: int) -> tuple[subprocess.Popen, dict]:

@@ -459,6 +459,73 @@ def test_cycle_reports_losses_between_waypoints(mode):
         assert tm == pytest.approx(t[dense.argmin()], abs=0.05)
 
 
+def _fly_cycles(plans: dict[str, Plan], cfg: HubConfig, cycles) -> tuple[dict[str, np.ndarray], list[str]]:
+    """The hub's cycle at each of ``cycles`` (hub s) over perfectly flown plans, adopting a revision
+    only as the hub does: when it passes max_speed with the hub's slack. The plans flown and the
+    revisions the hub would not have sent."""
+    from utm4d.hub import DroneSnapshot, monitoring_cycle
+    from utm4d.hub.config import SPEED_SLACK
+    from utm4d.plans import PlanError, validate_waypoints
+
+    wps = {k: p.waypoints.copy() for k, p in plans.items()}
+    refused = []
+    for now in cycles:
+        snaps = [DroneSnapshot(k, plans[k].priority, plans[k].max_speed, wps[k], 0.0, None, True) for k in wps]
+        for i, w in monitoring_cycle(snaps, float(now), cfg).revised.items():
+            k = snaps[i].id
+            try:
+                validate_waypoints(w, plans[k].max_speed * SPEED_SLACK, "<revision>", k)
+                wps[k] = w
+            except PlanError as e:
+                refused.append(f"t {now}: {e}")
+    return wps, refused
+
+
+def _flown_min(wps: dict[str, np.ndarray]) -> dict[tuple[str, str], float]:
+    t = np.arange(0.0, max(float(w[-1, 3]) for w in wps.values()), 0.01)
+    ids = sorted(wps)
+    return {(a, b): float(np.linalg.norm(position_at(wps[a], t) - position_at(wps[b], t), axis=1).min())
+            for i, a in enumerate(ids) for b in ids[i + 1:]}
+
+
+def _three_at_one_point() -> dict[str, Plan]:
+    """test_cluster_faults' crossing: three drones at 5 m/s (max_speed 12) meet at one point at
+    t = 22 s from the west (top), north-east (mid) and south-east (low); delta 10 m, horizon 12 s."""
+    from hubsim import converging
+
+    point = (0.0, 100.0)
+    return {"top": converging("top", 2, point, 180.0, 22.0), "mid": converging("mid", 1, point, 60.0, 22.0),
+            "low": converging("low", 0, point, -60.0, 22.0)}
+
+
+@pytest.mark.parametrize("start", [9.0, 9.5, 10.0])
+def test_a_revision_at_the_horizons_edge_returns_to_its_plan_within_max_speed(start):
+    """The crossing comes into the 12 s horizon at its edge, so the resolver moves the estimate's
+    last samples by metres. The revision returns to the plan after the horizon as slowly as
+    max_speed needs: it used to return within tau, and the hub refused it as too fast (16 m/s >
+    12.6) two cycles in a row while the drones came closer (found in test_cluster_faults)."""
+    cfg = HubConfig(safety_distance=10.0, tau=1.0, horizon=12.0)
+    wps, refused = _fly_cycles(_three_at_one_point(), cfg, np.arange(start, 22.0, 1.0))
+    assert refused == []
+    assert min(_flown_min(wps).values()) >= cfg.safety_distance + cfg.margin - cfg.clearance_m - 0.05
+
+
+@pytest.mark.parametrize("cycles", [[9, 10, 11, 15, 16, 17, 18, 19, 20, 21], list(range(12, 22)),
+                                    list(range(16, 22)), [9.5, 13.5, 17.5, 21]])
+def test_the_three_drone_crossing_stays_apart_when_cycles_are_missed(cycles):
+    """The same crossing with cycles missed, as when a monitor dies and another takes its tiles over
+    (the first list: 3 s without a cycle 11 s before the crossing), or when the conflict is first
+    seen late. The lowest-priority drone has to give way to both others: slowing down just before
+    the loss would leave it waiting inside the top drone's path, so the time stage slows it earlier.
+    Before that, the first list left top and low 6.8 m apart, flown (delta 10)."""
+    cfg = HubConfig(safety_distance=10.0, tau=1.0, horizon=12.0)
+    wps, refused = _fly_cycles(_three_at_one_point(), cfg, cycles)
+    assert refused == []
+    flown = _flown_min(wps)
+    assert min(flown.values()) >= cfg.safety_distance, flown
+    assert wps["top"].tolist() == _three_at_one_point()["top"].waypoints.tolist()  # the top priority never moves
+
+
 def test_plans_in_another_frame_are_converted_both_ways():
     from utm4d.hub import enu_to_frame
     from utm4d.plans import Origin

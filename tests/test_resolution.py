@@ -196,6 +196,24 @@ def test_a_conflict_at_take_off_starts_the_lower_priority_plan_later():
     assert res.points[off[1], 3] > 0  # b's start moved
 
 
+def test_a_mover_that_would_wait_inside_the_others_path_slows_down_earlier():
+    """Three drones meet at one point 10 s ahead (5 m/s, max_speed 12; delta 10 m + margin 2), the
+    lowest priority from the south-east. The pushes leave it 9.2 m from the top priority; slowing
+    the segment just before that loss would have it wait 4 m beside the top drone's line. It slows
+    an earlier segment instead (it was reported "boxed in", unresolved)."""
+    from hubsim import converging
+
+    point = (0.0, 100.0)
+    plans = [converging("top", 2, point, 180.0, 22.0), converging("mid", 1, point, 60.0, 22.0),
+             converging("low", 0, point, -60.0, 22.0)]
+    wps = [p.waypoints[p.waypoints[:, 3] >= 12.0] for p in plans]  # seen from t = 12 s
+    tr = Traffic.from_arrays([p.id for p in plans], [p.priority for p in plans], [p.max_speed for p in plans], wps)
+    frozen = tr.points[:, 3] <= 14.0  # the hub's freeze window, 2 tau
+    res = dc.resolve_continuous(tr, 10.0, 1.0, margin=2.0, frozen=frozen, may_start_later=False)
+    check_resolution(tr, res, separation=12.0)
+    assert res.delay[2] > 0 and res.delay[0] == 0
+
+
 def test_one_stuck_pair_does_not_stop_the_others():
     # pair 1: both first waypoints frozen 10 m apart at t = 0 (nothing can change it); pair 2: a
     # plain crossing elsewhere, which must still be resolved

@@ -61,6 +61,7 @@ DELAY_BATCH = 4  # delays probed per batch (a pair with a clean option stops loo
 RETRIES = 2  # fresh starts for pairs given up, once everything else is settled
 SOFT_ROUNDS = 2  # rounds of pushes for a pair left only inside the clearance band
 TIME_ROUNDS = 3  # rounds of the time stage before a pair is reported unresolved
+SLOW_BACK = (0, 1, 2, 4, 8)  # the time stage slows the segment ending this many waypoints before the loss
 MAX_FIRST_GAIN = 4.0  # a segment with one fixed end moves its other end by at most this x the push
 PUSH_KINDS = ("joint", "perpendicular", "horizontal", "vertical")
 
@@ -174,17 +175,18 @@ def _time_candidates(
     """Delay options per (mover, loss start): (option index, mover, first shifted local row, delay).
 
     Slow-down: the segment ending at the last waypoint k before the loss is flown more slowly, so
-    rows k.. arrive ``delay`` later (its start row k-1 must not be frozen). Start later: every row
-    of a plan that may start later. One option of each kind at most, times every delay.
+    rows k.. arrive ``delay`` later (its start row k-1 must not be frozen); or one of the segments
+    ending at k - 1, k - 2, k - 4, ... (:data:`SLOW_BACK`), down to the first unfrozen one: a mover
+    that waits just before the loss may wait inside the other's path (a crossing whose loss starts
+    where the paths are already closer than the separation). Start later: every row of a plan that
+    may start later. Each option times every delay.
     """
     opt, mv, first, dl = [], [], [], []
     t = points[:, 3]
     for q, (m, ts) in enumerate(zip(mover.tolist(), t_loss.tolist())):
         a, b = int(offsets[m]), int(offsets[m + 1])
         k = a + int(np.searchsorted(t[a:b], ts - 1e-9, side="right")) - 1  # last row at or before ts
-        shifts = []
-        if k >= a + 1 and not frozen[k - 1]:
-            shifts.append(k - a)
+        shifts = [k - j - a for j in SLOW_BACK if k - j >= a + 1 and not frozen[k - j - 1]]
         if may_start_later[m] and not frozen[a]:
             shifts.append(0)
         for s in shifts:

@@ -17,7 +17,7 @@ import numpy as np
 from ..deconfliction import grid_detector, resolve_continuous, resolve_geometric
 from ..deconfliction.zones import ZoneStage
 from ..monitoring import detect_continuous
-from ..plans import MIN_LAST_STEP, Traffic, position_at
+from ..plans import MIN_LAST_STEP, SPEED_TOLERANCE, Traffic, position_at
 from ..zones import PROHIBITED, ZoneIndex, merge_events, zone_pieces
 from .config import HubConfig
 
@@ -164,7 +164,7 @@ def estimate_all(drones: list["DroneSnapshot"], now: float, horizon: float, tau:
 
 def splice_revision(
     plan: np.ndarray, times: np.ndarray, displacement: np.ndarray, moved: np.ndarray, rejoin: float,
-    delay: np.ndarray | None = None,
+    delay: np.ndarray | None = None, max_speed: float | None = None,
 ) -> np.ndarray:
     """The revised plan: ``plan`` (n, 4; plan s) plus the resolution's displacement field.
 
@@ -180,7 +180,34 @@ def splice_revision(
     0 up to a slowed segment, its delay after): the revised plan reaches each original point
     that much later, piecewise linearly between the samples, and the whole rest of the plan after
     the last sample keeps the last sample's delay (a delay is not caught up).
+
+    With ``max_speed`` (m/s) the return to the plan after the estimate's end takes as long as it
+    must to keep every segment within it (``rejoin`` doubled, up to the plan's end): the resolver
+    only saw the horizon, so a return within ``rejoin`` of a big displacement at its edge (drones
+    converging just inside it) made a revision that failed max_speed and was never sent, cycle
+    after cycle, while the conflict came closer.
     """
+    if max_speed is None or not np.any(moved) or int(np.flatnonzero(moved)[-1]) + 1 < times.shape[0]:
+        return _splice(plan, times, displacement, moved, rejoin, delay)
+    limit = max_speed * (1 + SPEED_TOLERANCE)
+    span = max(float(plan[-1, 3]) - float(times[-1]), rejoin)
+    r = rejoin
+    while True:
+        out = _splice(plan, times, displacement, moved, r, delay)
+        seg = out[:, 3] > times[-1] - _SAME_TIME  # the return's segments (and the rest, unchanged)
+        seg = seg[1:] & seg[:-1]
+        dt = np.diff(out[:, 3])
+        speed = np.linalg.norm(np.diff(out[:, :3], axis=0), axis=1) / np.where(dt > 0, dt, 1.0)
+        if r >= span or not (seg & (speed > limit)).any():
+            return out
+        r = min(2.0 * r, span)
+
+
+def _splice(
+    plan: np.ndarray, times: np.ndarray, displacement: np.ndarray, moved: np.ndarray, rejoin: float,
+    delay: np.ndarray | None,
+) -> np.ndarray:
+    """:func:`splice_revision` with a fixed ``rejoin`` (s)."""
     idx = np.flatnonzero(moved)
     if idx.size == 0:
         return plan.copy()
@@ -415,7 +442,7 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
             # estimate), so the revised span joins the rest of the plan without a jump.
             result.revised[k] = splice_revision(
                 d.waypoints, est[k][:, 3] - d.schedule_offset, res.points[sl, :3] - est[k][:, :3], moved[sl], cfg.tau,
-                delay=res.points[sl, 3] - est[k][:, 3],
+                delay=res.points[sl, 3] - est[k][:, 3], max_speed=d.max_speed,
             )
             result.moved_pairs[k] = {e.b if e.a == k else e.a for e in events if k in (e.a, e.b)}
         result.resolved_drones = len(cluster)
