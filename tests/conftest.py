@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 
 import pytest
-from heavy import demand, tokens
+from heavy import cpu_logged, demand, tokens
 from hypothesis import settings
 from px4 import px4  # noqa: F401  (the fixture)
 
@@ -23,8 +23,11 @@ _PX4_OUTCOMES: dict[str, str] = {}
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
     """Every test runs (setup, call, teardown: module fixtures set up for it included) holding its
-    CPU tokens (tests/heavy.py), so the workers never ask more of the machine than it has."""
-    with tokens(demand(item)):
+    CPU tokens (tests/heavy.py), so the workers never ask more of the machine than it has. With
+    ``UTM4D_TEST_CPU_LOG=FILE`` each test's wall and CPU time (its worker and the children it
+    waited for) is appended to FILE as one JSON line: what calibrates the tokens."""
+    n = demand(item)
+    with tokens(n), cpu_logged(item.nodeid, n):
         yield
 
 
