@@ -2,9 +2,10 @@
 """The README's model-vs-real-PX4 table, its model side recomputed with today's model: for every
 row of the table (plan, follower, the real-PX4 space / time means measured), the model's figures
 (``utm4d track``'s simulate, median of seeds 0-2, as ``sitl/px4_flights.py --report``) and the
-ratios model / real, with how many of the figures are within 0.7-1.5x.
+ratios model / real, with how many of the figures are within 0.7-1.5x (the unrounded ratios;
+the README's column is rounded, so ``--only-readme`` may count one more).
 
-    python sitl/model_table.py [--readme README.md] [--param NAME=VALUE ...] [--only-readme]
+    python sitl/model_table.py [--readme README.md] [--param NAME=VALUE ...] [--seeds N ...] [--only-readme]
 
 ``--param``: a ``utm4d.vehicle_model.PX4Params`` field set for the model (to try a value before
 it is the default). ``--only-readme``: count the README's own ratio column, no simulation.
@@ -60,6 +61,8 @@ def main(argv=None) -> int:
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE")
     ap.add_argument("--only-readme", action="store_true")
     ap.add_argument("--followers", nargs="*", default=None, help="only these rows (default all)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2],
+                    help="model seeds, median (default 0 1 2, the README's; tune on others)")
     args = ap.parse_args(argv)
     params = replace(PX4Params(), **{k: float(v) for k, v in (p.split("=", 1) for p in args.param)})
     rows = readme_rows(args.readme)
@@ -72,11 +75,11 @@ def main(argv=None) -> int:
         if args.only_readme:
             ms, mt = s_px4 * rs, t_px4 * rt
         else:
-            ms, mt = model(plan, fol, params)
+            ms, mt = model(plan, fol, params, seeds=tuple(args.seeds))
         qs, qt = ms / s_px4, mt / t_px4
-        n_in += (LO <= round(qs, 2) <= HI) + (LO <= round(qt, 2) <= HI)
+        n_in += (LO <= qs <= HI) + (LO <= qt <= HI)  # the ratios themselves, not as printed
         n_readme += (LO <= rs <= HI) + (LO <= rt <= HI)
-        flag = "" if LO <= round(qs, 2) <= HI and LO <= round(qt, 2) <= HI else " *"
+        flag = "" if LO <= qs <= HI and LO <= qt <= HI else " *"
         print(f"| {plan} | {fol} | {s_px4:.3f} / {t_px4:.3f} | {ms:.3f} / {mt:.3f} | {qs:.2f} / {qt:.2f}{flag} "
               f"| {rs:.2f} / {rt:.2f} |", flush=True)
     print(f"\n{n_in} of {2 * len(rows)} figures within {LO}-{HI}x (README's column: {n_readme})")
