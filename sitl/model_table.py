@@ -46,13 +46,32 @@ def plan_file(plan: str) -> Path:
     raise SystemExit(f"no plan {plan}.yaml")
 
 
-def model(plan: str, follower: str, params: PX4Params, seeds=(0, 1, 2)) -> tuple[float, float]:
+def model_runs(plan: str, follower: str, params: PX4Params, seeds=(0, 1, 2)) -> np.ndarray:
+    """(len(seeds), 2): the model's space and time error means (m, s), one row per seed."""
     p = load_plans([plan_file(plan)]).plans[0]
-    rows = [(m["space_error"]["mean"], m["time_error"]["mean"])
-            for m in (metrics(simulate(p.waypoints, p.max_speed, follower, seed=s, params=params), p.waypoints)
-                      for s in seeds)]
-    s, t = np.median(np.array(rows), axis=0)
+    return np.array([(m["space_error"]["mean"], m["time_error"]["mean"])
+                     for m in (metrics(simulate(p.waypoints, p.max_speed, follower, seed=s, params=params), p.waypoints)
+                               for s in seeds)])
+
+
+def model(plan: str, follower: str, params: PX4Params, seeds=(0, 1, 2)) -> tuple[float, float]:
+    s, t = np.median(model_runs(plan, follower, params, seeds), axis=0)
     return float(s), float(t)
+
+
+def noise_ceiling(runs: list[np.ndarray], draws: int = 200, seed: int = 0) -> np.ndarray:
+    """How many of the 2 x len(runs) figures a *perfect* model would get within LO-HI x, judged as
+    the README judges it: the model itself stands in for PX4. Per draw, each row's seeds are
+    shuffled; the mean of 3 stands in for PX4's 3 flights, the median of 3 others for the model.
+    ``runs``: per row, (n >= 6, 2) per-seed figures. Returns the count of each draw."""
+    rng = np.random.default_rng(seed)
+    counts = np.zeros(draws, dtype=np.int64)
+    for r in runs:
+        for d in range(draws):
+            k = rng.permutation(r.shape[0])
+            ratio = np.median(r[k[3:6]], axis=0) / r[k[:3]].mean(axis=0)
+            counts[d] += int(((ratio >= LO) & (ratio <= HI)).sum())
+    return counts
 
 
 def main(argv=None) -> int:
@@ -63,6 +82,9 @@ def main(argv=None) -> int:
     ap.add_argument("--followers", nargs="*", default=None, help="only these rows (default all)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2],
                     help="model seeds, median (default 0 1 2, the README's; tune on others)")
+    ap.add_argument("--noise", type=int, default=0, metavar="N",
+                    help="also fly seeds 0..N-1 (N >= 6) of every row and print the noise ceiling: how many "
+                         "figures the model would get within the band against itself (3 seeds' mean as PX4)")
     args = ap.parse_args(argv)
     params = replace(PX4Params(), **{k: float(v) for k, v in (p.split("=", 1) for p in args.param)})
     rows = readme_rows(args.readme)
@@ -71,11 +93,19 @@ def main(argv=None) -> int:
     print("| plan | follower | PX4 space / time | model space / time | model / real | README ratio |")
     print("|---|---|---|---|---|---|")
     n_in = n_readme = 0
+    runs: list[np.ndarray] = []
+    if args.noise and args.noise < 6:
+        ap.error("--noise needs N >= 6 (3 seeds as PX4, 3 as the model)")
     for plan, fol, s_px4, t_px4, _, _, rs, rt in rows:
         if args.only_readme:
             ms, mt = s_px4 * rs, t_px4 * rt
+        elif args.noise and max(args.seeds) < args.noise:  # the seeds are among the noise runs
+            runs.append(model_runs(plan, fol, params, seeds=tuple(range(args.noise))))
+            ms, mt = (float(v) for v in np.median(runs[-1][args.seeds], axis=0))
         else:
             ms, mt = model(plan, fol, params, seeds=tuple(args.seeds))
+        if args.noise and len(runs) < len(rows) and not (max(args.seeds) < args.noise):
+            runs.append(model_runs(plan, fol, params, seeds=tuple(range(args.noise))))
         qs, qt = ms / s_px4, mt / t_px4
         n_in += (LO <= qs <= HI) + (LO <= qt <= HI)  # the ratios themselves, not as printed
         n_readme += (LO <= rs <= HI) + (LO <= rt <= HI)
@@ -83,6 +113,11 @@ def main(argv=None) -> int:
         print(f"| {plan} | {fol} | {s_px4:.3f} / {t_px4:.3f} | {ms:.3f} / {mt:.3f} | {qs:.2f} / {qt:.2f}{flag} "
               f"| {rs:.2f} / {rt:.2f} |", flush=True)
     print(f"\n{n_in} of {2 * len(rows)} figures within {LO}-{HI}x (README's column: {n_readme})")
+    if runs:
+        c = noise_ceiling(runs)
+        print(f"noise ceiling (the model against itself, {args.noise} seeds, 200 draws): median {np.median(c):.0f} "
+              f"of {2 * len(rows)}, 5-95 % {np.percentile(c, 5):.0f}-{np.percentile(c, 95):.0f}, "
+              f"min {c.min()}, max {c.max()}")
     return 0
 
 
