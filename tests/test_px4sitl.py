@@ -126,3 +126,16 @@ def test_command_replay_finds_no_bias_on_a_log_the_model_flew_itself(tmp_path):
     assert all(abs(b) < 0.01 for b, n in same.values() if n), same  # the CSV's rounded times shift a step by a substep
     faster = along_bias([log])  # the default model: half the drag, so faster than the 'PX4' of the log
     assert faster["speed 3-3.9"][0] > 0.2 and faster["speed 3-3.9"][1] > 50, faster
+
+
+def test_model_table_noise_ceiling_counts_what_noise_alone_takes_out():
+    """sitl/model_table.py --noise: rows whose seeds agree are always within the band; rows whose
+    seeds spread 10x fall out of it in some draws; every draw counts 2 figures per row at most."""
+    sys.path.insert(0, str(ROOT / "sitl"))
+    from model_table import noise_ceiling
+
+    steady = [np.full((8, 2), 0.2) for _ in range(5)]
+    assert (noise_ceiling(steady, draws=20) == 10).all()
+    spread = np.column_stack([np.geomspace(0.02, 0.2, 8), np.full(8, 0.1)])
+    c = noise_ceiling(steady + [spread], draws=50)
+    assert c.max() == 12 and c.min() == 11  # the spread row's space figure is in in some draws, out in others
