@@ -20,6 +20,13 @@ if os.environ.get("UTM4D_HYPOTHESIS") == "ci":
 _PX4_OUTCOMES: dict[str, str] = {}
 
 
+def pytest_collection_modifyitems(session, config, items):
+    """The real-time flights first, the biggest CPU claims first among them: the suite's time is
+    their wall time, and the CPU-bound tests then fill the cores around them (2026-12-23: the
+    real-PX4 tests, collected late, ran one after the other at the end for 4 minutes)."""
+    items.sort(key=lambda it: (it.get_closest_marker("slow") is None, -demand(it) if it.get_closest_marker("slow") else 0))
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
     """Every test runs (setup, call, teardown: module fixtures set up for it included) holding its

@@ -72,6 +72,7 @@ async def nats(tmp_path):
         srv.stop()
 
 
+@pytest.mark.cpu(1)  # mostly waiting on real time: 0.01-0.2 core measured (tests/heavy.py)
 async def test_cross_border_conflict_is_decided_once_by_one_monitor(nats):
     """Two drones on either side of a tile border owned by two different monitors, each on its own
     gateway, come within 2 m: the lower-priority one is revised by exactly one monitor, never two in
@@ -107,6 +108,7 @@ async def test_cross_border_conflict_is_decided_once_by_one_monitor(nats):
     assert {r["drone"] for r in every[0]["resolution"]["revisions"]} == {"lo"}
 
 
+@pytest.mark.cpu(1)  # mostly waiting on real time: 0.01-0.2 core measured (tests/heavy.py)
 async def test_drones_crossing_many_tiles_stay_monitored(nats):
     """Both drones cross three tiles (owned by both monitors in turn) before they meet, the conflict
     first inside the horizon only after the crossings: it is found and resolved all the same."""
@@ -131,6 +133,7 @@ async def test_drones_crossing_many_tiles_stay_monitored(nats):
     assert flown_min_distance(a, b) >= DELTA
 
 
+@pytest.mark.cpu(1)  # mostly waiting on real time: 0.01-0.2 core measured (tests/heavy.py)
 async def test_a_drone_reconnects_to_another_gateway_and_keeps_its_revision(nats):
     """lo, revised through gateway g0, loses g0 mid-flight (stopped): its client moves to g1 and
     registers there with its revision; the revision numbering goes on and hi is never revised."""
@@ -164,6 +167,7 @@ async def test_a_drone_reconnects_to_another_gateway_and_keeps_its_revision(nats
     assert revs == sorted(set(revs)) and revs[0] == 1  # monotonic across the move
 
 
+@pytest.mark.cpu(1)  # mostly waiting on real time: 0.01-0.2 core measured (tests/heavy.py)
 async def test_nats_restart_loses_no_plan_or_revision(nats, tmp_path):
     """Plans and revisions are in JetStream's file store: NATS stopped and started again on the same
     store, the gateways and monitors reconnect, GET /plans is unchanged, the numbering goes on, a

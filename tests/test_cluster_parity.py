@@ -115,6 +115,7 @@ async def test_telemetry_only_for_self_and_bad_input_survived(deployment):
     await ws_hi.close()
 
 
+@pytest.mark.cpu(1)  # mostly waiting on real time: 0.01-0.2 core measured (tests/heavy.py)
 async def test_conflict_revises_only_the_lower_priority_drone(deployment):
     hi_plan, lo_plan = crossing(split_offset())
     original = lo_plan.waypoints.copy()

@@ -563,6 +563,7 @@ async def test_second_registration_replaces_the_first_link(hub):
 # two drones on a conflicting course
 
 
+@pytest.mark.cpu(1)  # mostly waiting on real time: 0.01-0.2 core measured (tests/heavy.py)
 async def test_conflict_revises_only_the_lower_priority_drone(hub, tmp_path):
     h, srv = hub
     epoch = time.time() + 1.0
@@ -771,7 +772,7 @@ def test_serve_cli(tmp_path):
 # end to end: hub + two mocked PX4 vehicles + two `fly` flights with the hub link (real time)
 
 
-@pytest.mark.cpu(2)
+@pytest.mark.cpu(1)  # 0.15 core measured (tests/heavy.py)
 @pytest.mark.slow
 async def test_fly_with_hub_swaps_the_plan_mid_flight(tmp_path):
     from datetime import datetime, timedelta, timezone

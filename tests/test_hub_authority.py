@@ -111,6 +111,7 @@ def test_grant_is_the_authoritys():
 # over a real socket: the accepted message, /plans, and who is moved
 
 
+@pytest.mark.cpu(1)  # mostly waiting on real time: 0.01-0.2 core measured (tests/heavy.py)
 async def test_a_drone_cannot_make_itself_immovable(tmp_path):
     """`lo` declares the highest priority there is with a plain token: the hub flies it at 0 (the
     cap), says so in `accepted` and /plans/lo, and revises it, not `hi` (authority priority 1)."""

@@ -261,6 +261,7 @@ async def test_lost_drone_stays_monitored_on_its_shifted_plan_and_is_never_revis
         assert ("hi", "lost") in [(e["drone_id"], e["kind"]) for e in ev]
 
 
+@pytest.mark.cpu(1)  # mostly waiting on real time: 0.01-0.2 core measured (tests/heavy.py)
 async def test_non_conforming_drone_flagged_and_estimated_where_it_really_is(tmp_path):
     """`x` flies 7 m beside its plan: flagged non-conforming; `lo`, whose plan conflicts only with
     where `x` really is (not with `x`'s plan), is revised against it."""
@@ -553,6 +554,7 @@ def _sync_register(url: str, drone_id: str, stack: contextlib.ExitStack):
     return ws
 
 
+@pytest.mark.cpu(1)  # mostly waiting on real time: 0.01-0.2 core measured (tests/heavy.py)
 def test_fuzz_hub_stays_up_and_state_is_unchanged(threaded_hub):
     from websockets.exceptions import ConnectionClosed as Closed
     from websockets.sync.client import connect as sync_connect
@@ -679,7 +681,7 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.cpu(2)
+@pytest.mark.cpu(1)  # 0.15 core measured (tests/heavy.py)
 @pytest.mark.slow
 async def test_sigkill_mid_flight_over_mocked_px4_and_fly(tmp_path):
     """End to end: two mocked PX4 vehicles flown by `fly` with the hub link; the real `utm4d serve`
@@ -779,6 +781,7 @@ def test_broken_tokens_file_error_never_shows_a_token(tmp_path):
     assert "secret" not in str(e.value)
 
 
+@pytest.mark.cpu(1)  # mostly waiting on real time: 0.01-0.2 core measured (tests/heavy.py)
 async def test_a_flight_link_is_back_within_its_back_off_cap_of_the_hubs_return(tmp_path):
     """A drone in flight whose hub is gone for 10 s (restart, failover) is accepted again within
     FLIGHT_BACKOFF's cap (2 s, +-20 % jitter) of the hub's return: its retries never wait longer

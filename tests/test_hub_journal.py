@@ -13,6 +13,7 @@ import time
 
 import httpx
 import numpy as np
+import pytest
 
 from utm4d import messages as m
 from utm4d.hub import Hub, HubConfig, HubServer, Journal
@@ -83,6 +84,7 @@ def min_distance(a: SimDrone, b: SimDrone) -> float:
     return flown_min_distance(a, b)
 
 
+@pytest.mark.cpu(1)  # mostly waiting on real time: 0.01-0.2 core measured (tests/heavy.py)
 async def test_journal_that_cannot_open_degrades_the_hub_and_nothing_hangs(tmp_path, caplog):
     caplog.set_level(logging.INFO)
     (tmp_path / "file").write_text("a regular file, not a folder")
@@ -108,6 +110,7 @@ async def test_journal_that_cannot_open_degrades_the_hub_and_nothing_hangs(tmp_p
     assert any("sent before their journal commit" in r.getMessage() for r in caplog.records)
 
 
+@pytest.mark.cpu(1)  # mostly waiting on real time: 0.01-0.2 core measured (tests/heavy.py)
 async def test_commit_fault_mid_run_then_recovery_commits_what_was_held(tmp_path, caplog):
     caplog.set_level(logging.INFO)
     db = tmp_path / "hub.sqlite"

@@ -200,6 +200,7 @@ async def test_arm_denied_before_prearm_checks_pass():
         gcs.close()
 
 
+@pytest.mark.cpu(1)  # mostly waiting on real time: 0.01-0.2 core measured (tests/heavy.py)
 async def test_offboard_loss_failsafe_to_return_holding_first_in_the_air(raw):
     """PX4 SITL (no RC): COM_OF_LOSS_T after the last setpoint, AUTO.RTL; the failsafe holds
     COM_FAIL_ACT_T s before the return's climb; disarming in the air is TEMPORARILY_REJECTED."""
@@ -247,6 +248,7 @@ async def test_position_setpoint_type_mask_honoured(raw):
 # ----------------------------------------------------------------------------- MAVSDK 4.x
 
 
+@pytest.mark.cpu(1)  # mostly waiting on real time: 0.01-0.2 core measured (tests/heavy.py)
 async def test_mavsdk_arm_denied_then_takeoff_and_land():
     """Real MAVSDK: arm refused until pre-arm checks pass; takeoff to MIS_TAKEOFF_ALT; land and
     auto-disarm."""

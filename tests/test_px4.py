@@ -26,10 +26,10 @@ from utm4d.follower import DEFAULT_FOLLOWER, FOLLOWERS
 from utm4d.mock_vehicle import DEFAULT_HOME, plan_home
 from utm4d.plans import Origin, Plan, load_plans
 
-# one xdist worker flies them one after the other (--dist loadgroup): several real PX4s at once
-# beside the rest of the suite starve the 2 cores (the mock's real-time tests then miss their rates)
-# cpu(2): one or two PX4s (each about 0.2 core) and their flights (tests/heavy.py)
-pytestmark = [pytest.mark.px4, pytest.mark.slow, pytest.mark.cpu(2), pytest.mark.xdist_group("px4")]
+# cpu(2): one or two PX4s (each about 0.2 core) and their flights (tests/heavy.py). The CPU tokens,
+# not one xdist worker flying them one after the other (until 2026-12-23), keep several real PX4s
+# from starving the 2 cores: in one worker they were the suite's critical path (395 s in a row).
+pytestmark = [pytest.mark.px4, pytest.mark.slow, pytest.mark.cpu(2)]
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANS = ROOT / "flightplans"
@@ -132,7 +132,7 @@ FOLLOWER_BOUNDS = {  # follower -> (space mean m, time mean s, finish tolerance 
 }
 
 
-@pytest.mark.cpu(8)  # the whole machine (2 cores): feedforward 0.34 m > 0.3 beside other tests
+@pytest.mark.cpu(6)  # 0.6 core measured alone (machine-wide, 2026-12-23); 6 tokens keep CPU-bound tests away (feedforward 0.34 m > 0.3 beside them)
 async def test_a_whole_plan_per_follower_on_real_px4(px4):
     """The paper's straight plan flown by every follower, all at once (one PX4 each): completed,
     the errors within their bounds, the 4D followers on schedule, the default never faster than

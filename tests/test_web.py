@@ -191,6 +191,7 @@ async def sim_fly(client: HubClient, until_t: float) -> None:
         await asyncio.sleep(0.05)
 
 
+@pytest.mark.cpu(1)  # mostly waiting on real time: 0.01-0.2 core measured (tests/heavy.py)
 async def test_view_stream_during_a_conflict_and_replay_from_the_journal(tmp_path):
     hub = Hub(HubConfig(safety_distance=DELTA, tau=TAU, horizon=10.0, margin=MARGIN), authority(),
               Journal(tmp_path / "journal.sqlite"))
