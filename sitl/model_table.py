@@ -5,7 +5,7 @@ row of the table (plan, follower, the real-PX4 space / time means measured), the
 ratios model / real, with how many of the figures are within 0.7-1.5x (the unrounded ratios;
 the README's column is rounded, so ``--only-readme`` may count one more).
 
-    python sitl/model_table.py [--readme README.md] [--param NAME=VALUE ...] [--seeds N ...] [--only-readme]
+    python sitl/model_table.py [--readme README.md] [--param NAME=VALUE ...] [--seeds N ...] [--noise N] [--only-readme]
 
 ``--param``: a ``utm4d.vehicle_model.PX4Params`` field set for the model (to try a value before
 it is the default). ``--only-readme``: count the README's own ratio column, no simulation.
@@ -96,6 +96,10 @@ def main(argv=None) -> int:
     runs: list[np.ndarray] = []
     if args.noise and args.noise < 6:
         ap.error("--noise needs N >= 6 (3 seeds as PX4, 3 as the model)")
+    if args.noise and args.only_readme:
+        ap.error("--noise simulates: not with --only-readme")
+    if min(args.seeds) < 0:
+        ap.error("--seeds must be >= 0")
     for plan, fol, s_px4, t_px4, _, _, rs, rt in rows:
         if args.only_readme:
             ms, mt = s_px4 * rs, t_px4 * rt

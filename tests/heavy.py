@@ -131,6 +131,8 @@ def report(path: str, top: int = 25) -> str:
     machine's load over the run (the CPU of the tests running at each second, spread evenly over
     each test's wall time) against the cores there are."""
     rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    if not rows:
+        return f"{path}: no tests logged"
     out = [f"{'test':<90} {'tok':>3} {'wall s':>7} {'cpu s':>7} {'cores':>5} {'claims':>6}"]
     for r in sorted(rows, key=lambda r: -r["cpu_s"])[:top]:
         wall = max(r["end"] - r["start"], 1e-9)

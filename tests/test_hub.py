@@ -510,14 +510,33 @@ def test_a_revision_at_the_horizons_edge_returns_to_its_plan_within_max_speed(st
     assert min(_flown_min(wps).values()) >= cfg.safety_distance + cfg.margin - cfg.clearance_m - 0.05
 
 
+@pytest.mark.parametrize("delay", [0.0, 2.0])
+def test_the_return_to_the_plan_is_stretched_only_for_its_own_segments(delay):
+    """Found in review: with a delay the estimate's own last segments came after its end time and
+    were taken for the return; one of them a little over max_speed (12.08 m/s, within the hub's
+    slack) stretched the return over the whole 600 s plan. The return is the only part stretched:
+    back on the (delayed) plan within a few seconds."""
+    plan = np.array([[0, 0, 20, 0], [3000, 0, 20, 600.0]])  # 5 m/s for 600 s
+    times = np.arange(0.0, 12.5, 1.0)
+    moved = times >= 11.0
+    disp = np.zeros((times.size, 3))
+    disp[11:, 1] = [4.0, 15.0]  # 11 -> 12 s: 12.08 m/s; a return within 1 s would need 15.8
+    out = splice_revision(plan, times, disp, moved, 1.0, delay=np.where(moved, delay, 0.0), max_speed=12.0)
+    speed = np.linalg.norm(np.diff(out[:, :3], axis=0), axis=1) / np.diff(out[:, 3])
+    after = out[1:, 3] > 12.0 + delay + 1e-9  # the return's segments
+    assert speed[after].max() <= 12.0 * (1 + 1e-6)
+    back = out[np.abs(out[:, 1]) < 1e-9]
+    assert back[back[:, 3] > 12.0 + delay][0, 3] <= 12.0 + delay + 4.0  # back within 4 s, not at 600 s
+
+
 @pytest.mark.parametrize("cycles", [[9, 10, 11, 15, 16, 17, 18, 19, 20, 21], list(range(12, 22)),
                                     list(range(16, 22)), [9.5, 13.5, 17.5, 21]])
 def test_the_three_drone_crossing_stays_apart_when_cycles_are_missed(cycles):
     """The same crossing with cycles missed, as when a monitor dies and another takes its tiles over
     (the first list: 3 s without a cycle 11 s before the crossing), or when the conflict is first
-    seen late. The lowest-priority drone has to give way to both others: slowing down just before
-    the loss would leave it waiting inside the top drone's path, so the time stage slows it earlier.
-    Before that, the first list left top and low 6.8 m apart, flown (delta 10)."""
+    seen late. With the old splice the hub refused revisions as too fast here (all but the third
+    list fail on it), and the first list left top and low 6.8 m apart, flown (delta 10). The time
+    stage's earlier slow-downs are checked on their own in test_resolution."""
     cfg = HubConfig(safety_distance=10.0, tau=1.0, horizon=12.0)
     wps, refused = _fly_cycles(_three_at_one_point(), cfg, cycles)
     assert refused == []

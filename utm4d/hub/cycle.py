@@ -19,7 +19,7 @@ from ..deconfliction.zones import ZoneStage
 from ..monitoring import detect_continuous
 from ..plans import MIN_LAST_STEP, SPEED_TOLERANCE, Traffic, position_at
 from ..zones import PROHIBITED, ZoneIndex, merge_events, zone_pieces
-from .config import HubConfig
+from .config import SPEED_SLACK, HubConfig
 
 _UNHEARD_PRIORITY = 2**62  # effective priority of a drone that cannot receive revisions
 REACH = 3.0  # separations: plans closer than this to a conflicting one are resolved with it
@@ -181,8 +181,10 @@ def splice_revision(
     that much later, piecewise linearly between the samples, and the whole rest of the plan after
     the last sample keeps the last sample's delay (a delay is not caught up).
 
-    With ``max_speed`` (m/s) the return to the plan after the estimate's end takes as long as it
-    must to keep every segment within it (``rejoin`` doubled, up to the plan's end): the resolver
+    With ``max_speed`` (m/s; the hub passes the speed it accepts, max_speed x SPEED_SLACK) the
+    return to the plan after the estimate's end takes as long as it must to keep every segment of
+    the return within it (``rejoin`` doubled, up to the plan's end; the segments the resolver made
+    inside the estimate are not its business): the resolver
     only saw the horizon, so a return within ``rejoin`` of a big displacement at its edge (drones
     converging just inside it) made a revision that failed max_speed and was never sent, cycle
     after cycle, while the conflict came closer.
@@ -191,10 +193,11 @@ def splice_revision(
         return _splice(plan, times, displacement, moved, rejoin, delay)
     limit = max_speed * (1 + SPEED_TOLERANCE)
     span = max(float(plan[-1, 3]) - float(times[-1]), rejoin)
+    end = float(times[-1]) + (float(delay[-1]) if delay is not None and len(delay) else 0.0)  # the estimate's end, delayed
     r = rejoin
     while True:
         out = _splice(plan, times, displacement, moved, r, delay)
-        seg = out[:, 3] > times[-1] - _SAME_TIME  # the return's segments (and the rest, unchanged)
+        seg = out[:, 3] > end - _SAME_TIME  # the return's segments and the rest (not the resolver's own)
         seg = seg[1:] & seg[:-1]
         dt = np.diff(out[:, 3])
         speed = np.linalg.norm(np.diff(out[:, :3], axis=0), axis=1) / np.where(dt > 0, dt, 1.0)
@@ -442,7 +445,7 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
             # estimate), so the revised span joins the rest of the plan without a jump.
             result.revised[k] = splice_revision(
                 d.waypoints, est[k][:, 3] - d.schedule_offset, res.points[sl, :3] - est[k][:, :3], moved[sl], cfg.tau,
-                delay=res.points[sl, 3] - est[k][:, 3], max_speed=d.max_speed,
+                delay=res.points[sl, 3] - est[k][:, 3], max_speed=d.max_speed * SPEED_SLACK,
             )
             result.moved_pairs[k] = {e.b if e.a == k else e.a for e in events if k in (e.a, e.b)}
         result.resolved_drones = len(cluster)
