@@ -101,15 +101,14 @@ def main(argv=None) -> int:
     if min(args.seeds) < 0:
         ap.error("--seeds must be >= 0")
     for plan, fol, s_px4, t_px4, _, _, rs, rt in rows:
+        if args.noise:
+            runs.append(model_runs(plan, fol, params, seeds=tuple(range(args.noise))))
         if args.only_readme:
             ms, mt = s_px4 * rs, t_px4 * rt
         elif args.noise and max(args.seeds) < args.noise:  # the seeds are among the noise runs
-            runs.append(model_runs(plan, fol, params, seeds=tuple(range(args.noise))))
             ms, mt = (float(v) for v in np.median(runs[-1][args.seeds], axis=0))
         else:
             ms, mt = model(plan, fol, params, seeds=tuple(args.seeds))
-        if args.noise and len(runs) < len(rows) and not (max(args.seeds) < args.noise):
-            runs.append(model_runs(plan, fol, params, seeds=tuple(range(args.noise))))
         qs, qt = ms / s_px4, mt / t_px4
         n_in += (LO <= qs <= HI) + (LO <= qt <= HI)  # the ratios themselves, not as printed
         n_readme += (LO <= rs <= HI) + (LO <= rt <= HI)

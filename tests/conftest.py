@@ -24,7 +24,11 @@ def pytest_collection_modifyitems(session, config, items):
     """The real-time flights first, the biggest CPU claims first among them: the suite's time is
     their wall time, and the CPU-bound tests then fill the cores around them (2026-12-23: the
     real-PX4 tests, collected late, ran one after the other at the end for 4 minutes)."""
-    items.sort(key=lambda it: (it.get_closest_marker("slow") is None, -demand(it) if it.get_closest_marker("slow") else 0))
+    def order(item) -> tuple[bool, int]:
+        slow = item.get_closest_marker("slow") is not None
+        return not slow, -demand(item) if slow else 0
+
+    items.sort(key=order)
 
 
 @pytest.hookimpl(hookwrapper=True)

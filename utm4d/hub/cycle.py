@@ -184,10 +184,10 @@ def splice_revision(
     With ``max_speed`` (m/s; the hub passes the speed it accepts, max_speed x SPEED_SLACK) the
     return to the plan after the estimate's end takes as long as it must to keep every segment of
     the return within it (``rejoin`` doubled, up to the plan's end; the segments the resolver made
-    inside the estimate are not its business): the resolver
-    only saw the horizon, so a return within ``rejoin`` of a big displacement at its edge (drones
-    converging just inside it) made a revision that failed max_speed and was never sent, cycle
-    after cycle, while the conflict came closer.
+    inside the estimate are not its business): the resolver only saw the horizon, so a return
+    within ``rejoin`` of a big displacement at its edge (drones converging just inside it) made a
+    revision that failed max_speed and was never sent, cycle after cycle, while the conflict came
+    closer.
     """
     if max_speed is None or not np.any(moved) or int(np.flatnonzero(moved)[-1]) + 1 < times.shape[0]:
         return _splice(plan, times, displacement, moved, rejoin, delay)
