@@ -11,7 +11,7 @@ telemetry, for each window and gate) against it, from t0 to the plan's end, spli
 where the follower's reference accelerates more than 0.5 m/s^2 (corners, speed changes) or not:
 the median absolute error per axis (ENU x / y / z, m/s). First, per plan, the measured drift's
 std per axis (what the vehicle model's EKF_VEL_BIAS_E / _N / _Z stand for). The plan of each log
-is found from its name (PLAN_FOLLOWER_N.csv) in flightplans/ or sitl/heldout/.
+is found from its name (PLAN_FOLLOWER_N.csv) in flightplans/, sitl/heldout/ or sitl/ident/.
 """
 
 from __future__ import annotations
@@ -32,10 +32,10 @@ from utm4d.plans import load_plans  # noqa: E402
 
 def plan_of(csv: Path):
     stem = csv.stem.rsplit("_", 2)[0]
-    for d in (ROOT / "flightplans", ROOT / "sitl" / "heldout"):
+    for d in (ROOT / "flightplans", ROOT / "sitl" / "heldout", ROOT / "sitl" / "ident"):
         if (d / f"{stem}.yaml").is_file():
             return load_plans([d / f"{stem}.yaml"]).plans[0]
-    raise SystemExit(f"{csv}: no plan {stem}.yaml in flightplans/ or sitl/heldout/")
+    raise SystemExit(f"{csv}: no plan {stem}.yaml in flightplans/, sitl/heldout/ or sitl/ident/")
 
 
 def measured_drift(t: np.ndarray, p: np.ndarray, v: np.ndarray, half: int = 10) -> np.ndarray:

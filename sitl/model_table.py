@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The README's model-vs-real-PX4 table, its model side recomputed with today's model: for every
 row of the table (plan, follower, the real-PX4 space / time means measured), the model's figures
-(``utm4d track``'s simulate, median of seeds 0-2, as ``sitl/px4_flights.py --report``) and the
+(``utm4d track``'s simulate, median of seeds 0-9, as ``sitl/px4_flights.py --report``) and the
 ratios model / real, with how many of the figures are within 0.7-1.5x (the unrounded ratios;
 the README's column is rounded, so ``--only-readme`` may count one more).
 
@@ -80,8 +80,8 @@ def main(argv=None) -> int:
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE")
     ap.add_argument("--only-readme", action="store_true")
     ap.add_argument("--followers", nargs="*", default=None, help="only these rows (default all)")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2],
-                    help="model seeds, median (default 0 1 2, the README's; tune on others)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(range(10)),
+                    help="model seeds, median (default 0-9, the README's; tune on others)")
     ap.add_argument("--noise", type=int, default=0, metavar="N",
                     help="also fly seeds 0..N-1 (N >= 6) of every row and print the noise ceiling: how many "
                          "figures the model would get within the band against itself (3 seeds' mean as PX4)")

@@ -13,7 +13,7 @@ real-time priority, starves its simulator and spoils the flight rather than slow
 Results: OUT/<plan>_<follower>_<n>.json (``fly --json``) and .csv (the flown log), with ``--ulg``
 also PX4's own .ulg. ``--report``:
 per plan and follower the mean over the flights with the spread (min-max), the model's figure
-(``utm4d track``, median of seeds 0-2) and the ratio model / real PX4.
+(``utm4d track``, median of ``--model-seeds``, default 0-9) and the ratio model / real PX4.
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ def _start(build: str, home, run_root: Path, logger: bool = False):
             time.sleep(2.0)
 
 
-def model_figures(plan_file: Path, follower: str, seeds=(0, 1, 2)) -> tuple[float, float]:
+def model_figures(plan_file: Path, follower: str, seeds=tuple(range(10))) -> tuple[float, float]:
     from utm4d.tracking import metrics, simulate
 
     plan = load_plans([plan_file]).plans[0]
@@ -113,7 +113,7 @@ def model_figures(plan_file: Path, follower: str, seeds=(0, 1, 2)) -> tuple[floa
     return float(s), float(t)
 
 
-def report(out: Path, plans_dir: Path) -> str:
+def report(out: Path, plans_dir: Path, model_seeds=tuple(range(10))) -> str:
     groups: dict[tuple[str, str], list[dict]] = {}
     for f in sorted(out.glob("*.json")):
         doc = json.loads(f.read_text())
@@ -130,7 +130,7 @@ def report(out: Path, plans_dir: Path) -> str:
         pf = next((d / f"{plan}.yaml" for d in (plans_dir, ROOT / "sitl" / "heldout") if (d / f"{plan}.yaml").is_file()),
                   None)
         if pf is not None:
-            ms, mt = model_figures(pf, follower)
+            ms, mt = model_figures(pf, follower, model_seeds)
             model = f"{ms:.3f} / {mt:.3f}"
             ratio = f"{ms / s.mean():.2f} / {mt / t.mean():.2f}"
         else:
@@ -146,6 +146,10 @@ def main(argv=None) -> int:
     ap.add_argument("--build", default=os.environ.get("UTM4D_PX4_SITL"), help="PX4 SITL build folder")
     ap.add_argument("--followers", nargs="+", default=list(FOLLOWERS), choices=FOLLOWERS)
     ap.add_argument("--flights", type=int, default=3, help="flights per plan and follower (default 3)")
+    ap.add_argument("--first-flight", type=int, default=0, metavar="K",
+                    help="number the flights K..K+FLIGHTS-1 (default 0); flight k waits the k-th boot wait of its "
+                         "cell's sequence, so flights 0-2 replay the noise stretches of earlier flights 0-2 and "
+                         "K=3 flies new ones")
     ap.add_argument("--jobs", type=int, default=2, help="flights at once (default 2)")
     ap.add_argument("--out", type=Path, default=Path("out/px4"))
     ap.add_argument("--follower-option", action="append", default=[], metavar="NAME=VALUE",
@@ -159,13 +163,18 @@ def main(argv=None) -> int:
                          "noise on every boot, so flights must not all start the same time after it; 0 0: none)")
     ap.add_argument("--report", action="store_true", help="print the tables from OUT's flights")
     ap.add_argument("--plans-dir", type=Path, default=ROOT / "flightplans", help="where --report finds the plans")
+    ap.add_argument("--model-seeds", type=int, nargs="+", default=list(range(10)), metavar="SEED",
+                    help="--report's model column: the median over these seeds (default 0-9)")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.plans:
         if not args.build:
             ap.error("--build (or env UTM4D_PX4_SITL) is required to fly")
         px4sitl.usable_build(args.build)
-        jobs = [(p, f, k) for k in range(args.flights) for p in args.plans for f in args.followers]
+        if args.first_flight < 0 or args.flights < 1:
+            ap.error("--first-flight must be >= 0 and --flights >= 1")
+        jobs = [(p, f, k) for k in range(args.first_flight, args.first_flight + args.flights)
+                for p in args.plans for f in args.followers]
         with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
             futs = {pool.submit(fly_once, args.build, p, f, args.out / f"{p.stem}_{f}_{k}", args.follower_option,
                                 args.ulg, boot_wait(p.stem, f, k, tuple(args.boot_wait))): (p, f, k)
@@ -179,7 +188,9 @@ def main(argv=None) -> int:
                 except Exception as e:  # one failed flight does not stop the others
                     print(f"{p.stem} {f} #{k}: FAILED: {e}", flush=True)
     if args.report or not args.plans:
-        print(report(args.out, args.plans_dir))
+        if min(args.model_seeds) < 0:
+            ap.error("--model-seeds must be >= 0")
+        print(report(args.out, args.plans_dir, tuple(args.model_seeds)))
     return 0
 
 

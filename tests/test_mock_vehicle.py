@@ -360,6 +360,15 @@ def test_extra_params_override_the_mocks_defaults_and_unknown_names_are_refused(
         MockVehicle(MockConfig(extra_params={"MPC_LAND_CRAWL": 1.0}))
 
 
+def test_the_mock_shows_only_names_mavlink_can_carry_and_not_the_models_own_terms():
+    """A PARAM_VALUE's param_id holds 16 characters; the model-only terms (dead times, lags, the
+    disturbances, the EKF drift) are not PX4 parameters, so the mock does not list them."""
+    names = MockVehicle(MockConfig()).params
+    assert all(len(n) <= 16 for n in names), [n for n in names if len(n) > 16]
+    assert not [n for n in names if n.startswith(("DEAD_", "DRIFT_", "EKF_VEL_BIAS_"))]
+    assert "MPC_XY_VEL_MAX" in names
+
+
 def test_sim_param_texts_split_into_px4_params_and_extra_params():
     from utm4d.mock_vehicle import parse_params
     from utm4d.vehicle_model import PX4Params

@@ -88,7 +88,7 @@ def test_instance_numbers_are_claimed_once_each(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("tool", ["px4_flights.py", "px4_steps.py", "px4_cruise_steps.py", "command_replay.py",
-                                  "ulog_estimate.py"])
+                                  "ulog_estimate.py", "drift_process.py", "drift_fit.py"])
 def test_sitl_python_tools_have_a_command_line(tool):
     r = subprocess.run([sys.executable, str(ROOT / "sitl" / tool), "--help"], capture_output=True, text=True,
                        timeout=60)
@@ -139,3 +139,27 @@ def test_model_table_noise_ceiling_counts_what_noise_alone_takes_out():
     spread = np.column_stack([np.geomspace(0.02, 0.2, 8), np.full(8, 0.1)])
     c = noise_ceiling(steady + [spread], draws=50)
     assert c.max() == 12 and c.min() == 11  # the spread row's space figure is in in some draws, out in others
+
+
+def test_drift_process_measures_a_known_drift_on_a_log(tmp_path):
+    """sitl/drift_process.py on a log whose velocity estimate runs ahead of its position's rate by a
+    known drift: east a 16 s sine of amplitude 0.3 m/s (std 0.21, autocorrelation -1 at 8 s), north
+    nothing but a slow straight leg. The statistics found are the drift's, not the flight's."""
+    sys.path.insert(0, str(ROOT / "sitl"))
+    from drift_process import LAGS, log_stats, summary
+
+    t = np.arange(0.0, 45.0, 0.05)
+    drift_e = 0.3 * np.sin(2 * np.pi * t / 16.0)
+    p = np.column_stack([2.0 * t, 0.5 * t, np.full_like(t, 10.0)])  # the true (and estimated) position
+    v = np.column_stack([2.0 + drift_e, np.full_like(t, 0.5), np.zeros_like(t)])
+    log = tmp_path / "mixed_speed_carrot_0.csv"  # named after a shipped plan (45 s): the tool's window
+    np.savetxt(log, np.column_stack([t, p, v, v]), delimiter=",", header="t,x,y,z,vx,vy,vz,cmd_vx,cmd_vy,cmd_vz",
+               comments="", fmt="%.6f")
+    stats, dt = log_stats([log], 40.0)
+    assert len(stats) == 1 and dt == pytest.approx(0.05)
+    s = summary(stats)
+    assert s[0, 0] == pytest.approx(0.3 / np.sqrt(2), rel=0.05)  # east std, through the 1 s slope
+    assert s[0, 1] < 1e-3  # north: no drift
+    lag8 = 1 + LAGS.index(8.0)
+    assert s[lag8, 0] < -0.8  # half a period: swung back
+    assert s[1 + LAGS.index(1.0), 0] > 0.85

@@ -325,3 +325,25 @@ def test_a_jittery_vertical_setpoint_slows_the_cruise_as_on_px4():
     lo, hi, _ = SITL_FIGURES["xy_jitter_drop"]
     assert lo <= steady - jittered <= hi, (steady, jittered)
     assert steady == pytest.approx(3.22, abs=0.1)  # PX4: 3.17, 3.27
+
+
+@pytest.mark.parametrize("period", [0.0, 12.0])
+def test_the_ekf_velocity_drift_has_its_std_and_correlation(period):
+    """The EKF velocity-estimate drift (EKF_VEL_BIAS_*): of the std asked for on each axis; first
+    order (period 0) it decays without swinging, second order it swings back after half a period."""
+    par = replace(PX4Params(), EKF_VEL_BIAS_TC=4.0, EKF_VEL_BIAS_PERIOD=period,
+                  EKF_VEL_BIAS_E=0.3, EKF_VEL_BIAS_N=0.15, EKF_VEL_BIAS_Z=0.1)
+    m = VehicleModel(par, position=(0.0, 0.0, 10.0), seed=3)
+    hold = np.array([0.0, 0.0, 10.0])
+    m.step(20.0, position_sp=hold)
+    d = []
+    for _ in range(8000):  # 800 s at 10 Hz
+        m.step(0.1, position_sp=hold)
+        d.append(m.velocity_estimate_drift)
+    d = np.array(d) - np.mean(d, axis=0)
+    assert d.std(axis=0) == pytest.approx([0.3, 0.15, 0.1], rel=0.2)
+    half = (d[60:, 0] * d[:-60, 0]).mean() / d[:, 0].var()  # at 6 s
+    if period:
+        assert half < -0.1  # e^(-6/4) cos(pi) + ... = -0.06 ... -0.2
+    else:
+        assert half > 0.1  # e^(-6/4) = 0.22

@@ -129,7 +129,8 @@ LAND_DETECT_LAG = 1.0
 
 def _exposed(name: str) -> bool:
     """Whether the mock shows the :class:`PX4Params` field ``name`` as a PX4 parameter."""
-    return name.isupper() and not name.startswith(("DEAD_", "ATT_", "THR_", "DRIFT_", "GUST_", "GNSS_"))
+    return name.isupper() and not name.startswith(("DEAD_", "ATT_", "THR_", "DRIFT_", "GUST_", "GNSS_",
+                                                   "EKF_VEL_BIAS_"))
 
 
 def parse_params(items: Sequence[str] | None) -> tuple[PX4Params, dict[str, float]]:

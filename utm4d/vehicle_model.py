@@ -25,7 +25,10 @@ PX4's .ulg: the EKF_VEL_BIAS_* terms; PX4's velocity loop tracks that estimate, 
 position drifts), and whole flights of every follower (``sitl/px4_flights.py``: the in-flight
 disturbance DRIFT_ACC_XY, the faster offboard vertical channel; issue 12c: the drift is twice as
 large east as north on PX4 SITL, whichever way the drone flies, and with it DRIFT_ACC_XY 0.35 ->
-0.15 m/s^2: the model within 0.7-1.5x of every follower but ``predictive`` on the flights). Offboard velocity setpoints reach
+0.15 m/s^2: the model within 0.7-1.5x of every follower but ``predictive`` on the flights; 2026-12-23:
+the drift a second-order process, shape and level fitted on identification flights,
+``sitl/drift_process.py``: the model / PX4 ratios nearer 1, ``predictive``'s most; docs/sitl.md
+section 9). Offboard velocity setpoints reach
 PX4's velocity controller without the MPC_ACC_HOR_MAX / MPC_JERK_MAX shaping of its auto modes
 (PX4-Autopilot #27612, #18033); a trajectory setpoint (position + velocity) is stale by the
 link's latency only (SETPOINT_LATENCY), the rest of the dead time being PX4's response. The plain
@@ -99,11 +102,17 @@ class PX4Params:
     GUST_TC: float = 2.0  # s, gust correlation time
     GNSS_TC: float = 1.0  # s, correlation time of the (EKF-smoothed) GNSS position error
     GNSS_VEL_RATIO: float = 0.2  # 1/s, velocity-noise std per metre of position-noise std
-    EKF_VEL_BIAS_E: float = 0.3  # m/s, std of the EKF velocity estimate's drift from the position
-    EKF_VEL_BIAS_N: float = 0.15  # m/s  estimate's rate, east / north / up (PX4 SITL, v - dp/dt over
-    EKF_VEL_BIAS_Z: float = 0.13  # m/s  1 s: east 0.22-0.29 whichever way it flies, north 0.12-0.17,
-    #                                    up 0.11-0.19; issue 12c: isotropic 0.2 before)
-    EKF_VEL_BIAS_TC: float = 3.5  # s, its correlation time (PX4 SITL: 3.4-4.4 s)
+    EKF_VEL_BIAS_E: float = 0.35  # m/s, std of the EKF velocity estimate's drift from the position
+    EKF_VEL_BIAS_N: float = 0.16  # m/s  estimate's rate, east / north / up, on flights soon after
+    EKF_VEL_BIAS_Z: float = 0.15  # m/s  PX4's boot (sitl/drift_process.py --fit --level; issue 12c:
+    #                                    0.3 / 0.15 / 0.13 first order, from the std over 1 s alone)
+    EKF_VEL_BIAS_TC: float = 4.0  # s, decay time of its correlation (envelope, second order)
+    EKF_VEL_BIAS_PERIOD: float = 18.0  # s, 0: the drift is first order (Gauss-Markov, EKF_VEL_BIAS_TC);
+    #   > 0: second order, a randomly driven damped oscillation of this period whose envelope
+    #   decays in EKF_VEL_BIAS_TC (the EKF's velocity/position error loop closed by GNSS fusion).
+    #   Fitted 2026-12-23 on flown logs, the same estimator on both sides (sitl/drift_process.py):
+    #   PX4's drift is smoother than a first-order one (autocorrelation 0.87-0.89 at 1 s) and
+    #   swings back (-0.30 at 8 s)
 
 
 class _Noise:
@@ -158,6 +167,7 @@ class VehicleModel:
         self._gnss = np.zeros(3)  # GNSS position error, m
         self._gnss_v = np.zeros(3)  # GNSS velocity error, m/s
         self._vbias = [0.0, 0.0, 0.0]  # EKF velocity-estimate drift, m/s (what PX4 controls on)
+        self._vbias_rate = [0.0, 0.0, 0.0]  # its rate, m/s^2 (second-order drift only)
         # (t, velocity, vdot) history for the in-loop estimate latency EST_DELAY_*
         self._vhist: deque = deque([(-math.inf, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))])
         # dead-time buffer of (time, velocity_sp | None, position_sp | None), tuples of floats
@@ -184,6 +194,12 @@ class VehicleModel:
     def measured_position(self) -> np.ndarray:
         """Position as GNSS/EKF reports it: true + correlated error of std ``noise_m``, ENU m."""
         return self.position + self._gnss
+
+    @property
+    def velocity_estimate_drift(self) -> np.ndarray:
+        """The EKF velocity estimate's drift from the position estimate's rate now (EKF_VEL_BIAS_*),
+        ENU m/s: what :meth:`measured_velocity` adds to the true velocity besides the GNSS error."""
+        return np.array(self._vbias)
 
     def measured_velocity(self) -> np.ndarray:
         """Velocity as the EKF reports it: true + its drift from the position estimate's rate
@@ -243,9 +259,14 @@ class VehicleModel:
                 a = math.exp(-h / tc)
                 return a, math.sqrt(1.0 - a * a)
 
+            if par.EKF_VEL_BIAS_PERIOD > 0:  # d'' + 2a d' + w0^2 d = q w, var(d) = q^2 / (4 a w0^2)
+                a = 1.0 / par.EKF_VEL_BIAS_TC
+                w0sq = (2.0 * math.pi / par.EKF_VEL_BIAS_PERIOD) ** 2 + a * a
+                vb = (-2.0 * a * h, -w0sq * h, 2.0 * math.sqrt(a * w0sq * h))
+            else:
+                vb = ou(par.EKF_VEL_BIAS_TC)
             c = (ou(par.DRIFT_TC), ou(par.HOLD_DRIFT_TC), ou(par.GUST_TC), ou(par.GNSS_TC),
-                 1.0 - math.exp(-h / par.ATT_TAU_XY), 1.0 - math.exp(-h / par.THR_TAU_Z),
-                 ou(par.EKF_VEL_BIAS_TC))
+                 1.0 - math.exp(-h / par.ATT_TAU_XY), 1.0 - math.exp(-h / par.THR_TAU_Z), vb)
             self._coef[h] = c
         return c
 
@@ -264,7 +285,7 @@ class VehicleModel:
 
     def _substep(self, h: float) -> None:
         par = self.params
-        (a_dr, b_dr), (a_ho, b_ho), (a_gu, b_gu), (a_gn, b_gn), f_xy, f_z, (a_vb, b_vb) = self._coefficients(h)
+        (a_dr, b_dr), (a_ho, b_ho), (a_gu, b_gu), (a_gn, b_gn), f_xy, f_z, c_vb = self._coefficients(h)
         nz = self._noise.row()
         cmd_xy, cmd_z = self._delayed()
         px, py, pz = self.position.tolist()
@@ -312,8 +333,17 @@ class VehicleModel:
         else:
             vb = self._vbias
             if not ground:
-                for i, std in ((0, par.EKF_VEL_BIAS_E), (1, par.EKF_VEL_BIAS_N), (2, par.EKF_VEL_BIAS_Z)):
-                    vb[i] = a_vb * vb[i] + b_vb * std * nz[15 + i]
+                stds = (par.EKF_VEL_BIAS_E, par.EKF_VEL_BIAS_N, par.EKF_VEL_BIAS_Z)
+                if len(c_vb) == 3:  # second order (semi-implicit Euler: the rate first)
+                    damp, spring, q = c_vb
+                    vr = self._vbias_rate
+                    for i in range(3):
+                        vr[i] += damp * vr[i] + spring * vb[i] + q * stds[i] * nz[15 + i]
+                        vb[i] += h * vr[i]
+                else:
+                    a_vb, b_vb = c_vb
+                    for i in range(3):
+                        vb[i] = a_vb * vb[i] + b_vb * stds[i] * nz[15 + i]
             a_ff = (cmd_xy[3][0], cmd_xy[3][1], 0.0) if cmd_xy[3] is not None else (0.0, 0.0, 0.0)
             if cmd_z[3] is not None:
                 a_ff = (a_ff[0], a_ff[1], cmd_z[3][2])
