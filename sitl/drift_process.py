@@ -18,10 +18,11 @@ than in the first minutes, where every table flight is) and the mismatch of the 
 
 Why: the first-order (Gauss-Markov) drift identified in issue 12 (std and 1/e time) left
 ``predictive``, whose correction is bounded to 0.6 m/s while on schedule, at 0.55-0.9x of PX4's
-space error on most plans. Measured this way, PX4's drift is smoother than that (autocorrelation
-0.87-0.89 at 1 s against 0.72) and swings back (-0.30 at 8 s), as a GNSS-aided EKF's
-velocity/position error loop does, and it is larger in the first minutes after PX4's boot than
-later. docs/sitl.md section 9 has the fit, and how it was judged.
+space error on most plans. Measured this way, PX4's drift is smoother than that (east
+autocorrelation 0.87-0.89 at 1 s against 0.72; north 0.82 against 0.74) and swings back (-0.30
+at 8 s east), as a GNSS-aided EKF's velocity/position error loop does, and it was larger on the
+identification flights in the first minutes after PX4's boot than on the later ones.
+docs/sitl.md section 9 has the fit, and how it was judged.
 """
 
 from __future__ import annotations
@@ -62,7 +63,8 @@ def window_stats(d: np.ndarray, dt: float) -> np.ndarray:
 
 
 def windows(d: np.ndarray, dt: float, length: float) -> list[np.ndarray]:
-    """Consecutive whole windows of ``length`` s of d (NaN rows dropped first)."""
+    """Consecutive whole windows of ``length`` s of d (NaN rows dropped first: the estimator's
+    ends; a flown log has no gaps inside the plan's time)."""
     d = d[np.isfinite(d).all(axis=1)]
     n = int(round(length / dt))
     return [d[i:i + n] for i in range(0, len(d) - n + 1, n)]
@@ -98,7 +100,7 @@ def model_stats(params: PX4Params, n_windows: int, length: float, dt: float, see
     per_seed = max(1, -(-n_windows // len(seeds)))
     out = []
     for s in seeds:
-        d = model_drift(params, per_seed * length + 2.0, dt, s)  # + the estimator's NaN ends
+        d = model_drift(params, per_seed * length + 30 * dt, dt, s)  # + the estimator's NaN ends (10 samples each)
         t = np.arange(len(d)) * dt
         d = measured_drift(t, np.zeros_like(d), d)  # the logs' estimator: d's slope-window mean
         out += [window_stats(w, dt) for w in windows(d, dt, length)]
@@ -134,12 +136,17 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.window < 3 * max(LAGS):
         ap.error(f"--window must be at least {3 * max(LAGS):g} s")
+    if args.level and not args.fit:
+        ap.error("--level needs --fit")
     params = PX4Params()
     for kv in args.param:
-        name, _, value = kv.partition("=")
-        if not hasattr(params, name):
-            ap.error(f"--param {kv}: PX4Params has no field {name!r}")
-        params = replace(params, **{name: float(value)})
+        name, eq, value = kv.partition("=")
+        if not eq or not hasattr(params, name):
+            ap.error(f"--param {kv}: expected NAME=VALUE, NAME a PX4Params field")
+        try:
+            params = replace(params, **{name: float(value)})
+        except ValueError:
+            ap.error(f"--param {kv}: {value!r} is not a number")
     flown, dt = log_stats(args.logs, args.window)
     if not flown:
         ap.error(f"no whole window of {args.window:g} s in the logs")
@@ -151,8 +158,6 @@ def main(argv=None) -> int:
     m_stats = model_stats(params, MODEL_WINDOWS, args.window, dt)
     m = summary(m_stats)
     print(show(f"model (TC {params.EKF_VEL_BIAS_TC:g} s, period {params.EKF_VEL_BIAS_PERIOD:g} s)", m, len(m_stats)))
-    if args.level and not args.fit:
-        ap.error("--level needs --fit")
     if args.fit:
         level = f
         if args.level:

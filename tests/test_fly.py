@@ -209,8 +209,10 @@ async def test_three_vehicles_at_once_share_one_clock():
         assert r.metrics["finish_time"] == pytest.approx(p.waypoints[-1, 3], abs=0.5), p.id
         assert r.metrics["time_error"]["mean"] < 0.3 and r.metrics["space_error"]["mean"] < 0.3
         assert samples[p.id] == r.log.t.shape[0]
-        # one shared clock: plan t = 0 is `start` for every drone
-        assert r.log.t[0] == pytest.approx(0.0, abs=0.1)
+        # one shared clock: plan t = 0 is `start` for every drone (a clock of its own would be off
+        # by its connect and take-off time, seconds); the first 20 Hz tick may come late on a loaded
+        # machine (0.12 s in a CI dry run with six workers on two cores, 2026-12-23)
+        assert r.log.t[0] == pytest.approx(0.0, abs=0.25)
     assert all(not v.armed for v in vehicles)
 
 
