@@ -41,7 +41,7 @@ sys.path.insert(0, str(ROOT / "sitl"))
 
 from drift_fit import measured_drift, plan_of  # noqa: E402
 from utm4d.tracking import read_log_csv  # noqa: E402
-from utm4d.vehicle_model import PX4Params, VehicleModel  # noqa: E402
+from utm4d.vehicle_model import PX4Params, VehicleModel, with_params  # noqa: E402
 
 LAGS = (1.0, 2.0, 4.0, 8.0)  # s
 AXES = ("east", "north", "up")
@@ -138,15 +138,10 @@ def main(argv=None) -> int:
         ap.error(f"--window must be at least {3 * max(LAGS):g} s")
     if args.level and not args.fit:
         ap.error("--level needs --fit")
-    params = PX4Params()
-    for kv in args.param:
-        name, eq, value = kv.partition("=")
-        if not eq or not hasattr(params, name):
-            ap.error(f"--param {kv}: expected NAME=VALUE, NAME a PX4Params field")
-        try:
-            params = replace(params, **{name: float(value)})
-        except ValueError:
-            ap.error(f"--param {kv}: {value!r} is not a number")
+    try:
+        params = with_params(args.param)
+    except ValueError as e:
+        ap.error(f"--param {e}")
     flown, dt = log_stats(args.logs, args.window)
     if not flown:
         ap.error(f"no whole window of {args.window:g} s in the logs")

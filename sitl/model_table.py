@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import re
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 
 from utm4d.plans import load_plans  # noqa: E402
 from utm4d.tracking import metrics, simulate  # noqa: E402
-from utm4d.vehicle_model import PX4Params  # noqa: E402
+from utm4d.vehicle_model import PX4Params, with_params  # noqa: E402
 
 ROW = re.compile(r"^\| (\w+) \| (\w+) \| (\d+) \| ([\d.]+) \([^)]*\) \| ([\d.]+) \([^)]*\) \| [\d.]+ \| "
                  r"([\d.]+) / ([\d.]+) \| ([\d.]+) / ([\d.]+) \|$")
@@ -86,7 +85,10 @@ def main(argv=None) -> int:
                     help="also fly seeds 0..N-1 (N >= 6) of every row and print the noise ceiling: how many "
                          "figures the model would get within the band against itself (3 seeds' mean as PX4)")
     args = ap.parse_args(argv)
-    params = replace(PX4Params(), **{k: float(v) for k, v in (p.split("=", 1) for p in args.param)})
+    try:
+        params = with_params(args.param)
+    except ValueError as e:
+        ap.error(f"--param {e}")
     rows = readme_rows(args.readme)
     if args.followers:
         rows = [r for r in rows if r[1] in args.followers]

@@ -26,7 +26,6 @@ import asyncio
 import json
 import os
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +33,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from utm4d.vehicle_model import PX4Params, replay_commands, step_metrics  # noqa: E402
+from utm4d.vehicle_model import PX4Params, replay_commands, step_metrics, with_params  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "sitl"))
 from px4_steps import offboard_at_10m  # noqa: E402
@@ -118,9 +117,9 @@ def main(argv=None) -> int:
                     help="a utm4d.vehicle_model.PX4Params field set for the model's column (to try a value)")
     args = ap.parse_args(argv)
     try:
-        params = replace(PX4Params(), **{k: float(v) for k, v in (p.split("=", 1) for p in args.param)})
-    except (TypeError, ValueError) as e:
-        ap.error(f"--param: {e}")
+        params = with_params(args.param)
+    except ValueError as e:
+        ap.error(f"--param {e}")
     if args.from_json:
         saved = [(np.array(r["log"]), {k: tuple(v) for k, v in r["marks"].items()})
                  for f in args.from_json for r in json.loads(f.read_text())]

@@ -347,3 +347,16 @@ def test_the_ekf_velocity_drift_has_its_std_and_correlation(period):
         assert half < -0.1  # e^(-6/4) cos(pi) + ... = -0.06 ... -0.2
     else:
         assert half > 0.1  # e^(-6/4) = 0.22
+
+
+def test_param_texts_set_fields_and_bad_ones_are_named():
+    """The sitl tools' --param NAME=VALUE (utm4d.vehicle_model.with_params)."""
+    from utm4d.vehicle_model import with_params
+
+    assert with_params(["EKF_VEL_BIAS_PERIOD=0", " SIH_KDV = 2"]) == replace(PX4Params(), EKF_VEL_BIAS_PERIOD=0.0,
+                                                                             SIH_KDV=2.0)
+    assert with_params([], QUIET) == QUIET
+    for bad, why in (("SIH_KDV", "expected NAME=VALUE"), ("NO_SUCH=1", "expected NAME=VALUE"),
+                     ("SIH_KDV=fast", "'fast' is not a number")):
+        with pytest.raises(ValueError, match=why):
+            with_params([bad])

@@ -334,7 +334,7 @@ class VehicleModel:
             vb = self._vbias
             if not ground:
                 stds = (par.EKF_VEL_BIAS_E, par.EKF_VEL_BIAS_N, par.EKF_VEL_BIAS_Z)
-                if len(c_vb) == 3:  # second order (semi-implicit Euler: the rate first)
+                if par.EKF_VEL_BIAS_PERIOD > 0:  # second order (semi-implicit Euler: the rate first)
                     damp, spring, q = c_vb
                     vr = self._vbias_rate
                     for i in range(3):
@@ -480,6 +480,22 @@ def _latest(buf: deque, t: float) -> tuple:
             out = e
         else:
             break
+    return out
+
+
+def with_params(items, params: PX4Params | None = None) -> PX4Params:
+    """``params`` (default PX4's defaults) with ``NAME=VALUE`` texts applied (the sitl tools'
+    ``--param``); ValueError naming the text when it is not NAME=VALUE, NAME not a field or VALUE
+    not a number."""
+    out = params if params is not None else PX4Params()
+    for text in items:
+        name, eq, value = (x.strip() for x in text.partition("="))
+        if not eq or name not in PX4Params.__dataclass_fields__:
+            raise ValueError(f"{text!r}: expected NAME=VALUE, NAME a PX4Params field")
+        try:
+            out = replace(out, **{name: float(value)})
+        except ValueError:
+            raise ValueError(f"{text!r}: {value!r} is not a number") from None
     return out
 
 
