@@ -13,7 +13,7 @@ real-time priority, starves its simulator and spoils the flight rather than slow
 Results: OUT/<plan>_<follower>_<n>.json (``fly --json``) and .csv (the flown log), with ``--ulg``
 also PX4's own .ulg. ``--report``:
 per plan and follower the mean over the flights with the spread (min-max), the model's figure
-(``utm4d track``, median of ``--model-seeds``, default 0-9) and the ratio model / real PX4.
+(``utm4d track``, mean over ``--model-seeds``, default 0-19) and the ratio model / real PX4.
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ from utm4d import px4sitl  # noqa: E402
 from utm4d.follower import FOLLOWERS  # noqa: E402
 from utm4d.mock_vehicle import DEFAULT_HOME, plan_home  # noqa: E402
 from utm4d.plans import load_plans  # noqa: E402
+from utm4d.tracking import MODEL_SEEDS, predicted_figures  # noqa: E402
 
 
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # 0.618...
@@ -102,18 +103,7 @@ def _start(build: str, home, run_root: Path, logger: bool = False):
             time.sleep(2.0)
 
 
-def model_figures(plan_file: Path, follower: str, seeds=tuple(range(10))) -> tuple[float, float]:
-    from utm4d.tracking import metrics, simulate
-
-    plan = load_plans([plan_file]).plans[0]
-    rows = [(m["space_error"]["mean"], m["time_error"]["mean"])
-            for m in (metrics(simulate(plan.waypoints, plan.max_speed, follower, seed=s), plan.waypoints)
-                      for s in seeds)]
-    s, t = np.median(np.array(rows), axis=0)
-    return float(s), float(t)
-
-
-def report(out: Path, plans_dir: Path, model_seeds=tuple(range(10))) -> str:
+def report(out: Path, plans_dir: Path, model_seeds=MODEL_SEEDS) -> str:
     groups: dict[tuple[str, str], list[dict]] = {}
     for f in sorted(out.glob("*.json")):
         doc = json.loads(f.read_text())
@@ -130,7 +120,8 @@ def report(out: Path, plans_dir: Path, model_seeds=tuple(range(10))) -> str:
         pf = next((d / f"{plan}.yaml" for d in (plans_dir, ROOT / "sitl" / "heldout") if (d / f"{plan}.yaml").is_file()),
                   None)
         if pf is not None:
-            ms, mt = model_figures(pf, follower, model_seeds)
+            plan_doc = load_plans([pf]).plans[0]
+            ms, mt = predicted_figures(plan_doc.waypoints, plan_doc.max_speed, follower, model_seeds)
             model = f"{ms:.3f} / {mt:.3f}"
             ratio = f"{ms / s.mean():.2f} / {mt / t.mean():.2f}"
         else:
@@ -163,8 +154,8 @@ def main(argv=None) -> int:
                          "noise on every boot, so flights must not all start the same time after it; 0 0: none)")
     ap.add_argument("--report", action="store_true", help="print the tables from OUT's flights")
     ap.add_argument("--plans-dir", type=Path, default=ROOT / "flightplans", help="where --report finds the plans")
-    ap.add_argument("--model-seeds", type=int, nargs="+", default=list(range(10)), metavar="SEED",
-                    help="--report's model column: the median over these seeds (default 0-9)")
+    ap.add_argument("--model-seeds", type=int, nargs="+", default=list(MODEL_SEEDS), metavar="SEED",
+                    help="--report's model column: the mean over these seeds (default 0-19)")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.plans:

@@ -8,8 +8,8 @@ vehicle model calls EKF_VEL_BIAS (``utm4d.vehicle_model.PX4Params``).
 Reads ``vehicle_local_position`` (estimate) and ``vehicle_local_position_groundtruth`` (SIH) with
 pyulog (``pip install pyulog``; a flight with PX4's logger on: ``utm4d.px4sitl.start(...,
 logger=True)``). Prints, per NED axis, the estimate's position and velocity error against the
-truth (mean, std), the drift d = v_est - d(p_est)/dt over 1 s windows (std, correlation time)
-and the heading estimate's error (deg).
+truth (mean, std), the drift d = v_est - d(p_est)/dt over 1 s windows (std, correlation time),
+the largest speed estimated and flown (truth), and the heading estimate's error (deg).
 """
 
 from __future__ import annotations
@@ -60,6 +60,11 @@ def main(argv=None) -> int:
         drift = np.convolve(ve, np.ones(k + 1) / (k + 1), "valid") - (pe[k:] - pe[:-k]) / (k * 0.05)
         print(f"{name:5s} {np.mean(pe - pt):12.3f} {np.std(pe - pt):6.3f} {np.mean(ve - vt):12.3f} "
               f"{np.std(ve - vt):6.3f} {np.std(drift):9.3f} {correlation_time(drift, 0.05):8.2f}")
+    speed = [np.linalg.norm(np.c_[[np.interp(grid, tm, data[v]) for v in ("vx", "vy", "vz")]], axis=0)
+             for tm, data in ((te, est), (tt, tru))]
+    i = int(np.argmax(speed[0]))
+    print(f"speed: estimate max {speed[0].max():.3f} m/s (the truth then {speed[1][i]:.3f}), "
+          f"truth max {speed[1].max():.3f} m/s")
     a, g = d["vehicle_attitude"], d["vehicle_attitude_groundtruth"]
 
     def yaw(data) -> np.ndarray:

@@ -230,6 +230,27 @@ async def test_offboard_loss_failsafe_to_return_holding_first_in_the_air(raw):
     assert await gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == M.MAV_RESULT_TEMPORARILY_REJECTED
 
 
+
+async def test_return_climbs_to_rtl_return_alt_but_never_descends_to_it():
+    """PX4's return: after the failsafe's hold, climb to RTL_RETURN_ALT (30 m, PX4's multicopter
+    default) and fly home there; a drone already higher flies home at its own altitude."""
+    from utm4d.vehicle_model import VehicleModel, quiet
+
+    for z0, cruise in ((10.0, 30.0), (45.0, 45.0)):
+        v = MockVehicle(MockConfig())
+        assert v.params["RTL_RETURN_ALT"][0] == 30.0
+        v.model = VehicleModel(quiet(v.config.params), position=(40.0, 0.0, z0))
+        v._set_mode("RTL", "test")
+        v._mode_since = v.now - 10.0  # past COM_FAIL_ACT_T
+        lowest, zs = float("inf"), []
+        while v.mode == "RTL" and len(zs) < 4000:  # 0.05 s steps, 200 s at most
+            v._rtl(0.05)
+            zs.append(v.model.position[2])
+            if np.hypot(*v.model.position[:2]) < 30.0:  # on the way home
+                lowest = min(lowest, v.model.position[2])
+        assert v.mode == "LAND", (z0, zs[-1], v.model.position)
+        assert lowest == pytest.approx(cruise, abs=1.0) and max(zs) < cruise + 1.5, (z0, lowest, max(zs))
+
 async def test_position_setpoint_type_mask_honoured(raw):
     vehicle, gcs = raw
     mask_pos = 0b1101_1111_1000  # use x, y, z only
@@ -361,12 +382,22 @@ def test_extra_params_override_the_mocks_defaults_and_unknown_names_are_refused(
 
 
 def test_the_mock_shows_only_names_mavlink_can_carry_and_not_the_models_own_terms():
-    """A PARAM_VALUE's param_id holds 16 characters; the model-only terms (dead times, lags, the
-    disturbances, the EKF drift) are not PX4 parameters, so the mock does not list them."""
+    """A PARAM_VALUE's param_id holds 16 characters; the model-only terms (dead times, lags,
+    estimate delays, anti-windup, the disturbances, the hold wander, the EKF drift) are not PX4
+    parameters, so the mock does not list them (tests/test_px4.py checks the rest against PX4)."""
+    from utm4d.mock_vehicle import EXTRA_PARAMS, parse_params
+    from utm4d.vehicle_model import PX4_PARAMETERS, PX4Params
+
     names = MockVehicle(MockConfig()).params
     assert all(len(n) <= 16 for n in names), [n for n in names if len(n) > 16]
-    assert not [n for n in names if n.startswith(("DEAD_", "DRIFT_", "EKF_VEL_BIAS_"))]
-    assert "MPC_XY_VEL_MAX" in names
+    model_only = set(PX4Params.__dataclass_fields__) - PX4_PARAMETERS
+    assert {"DEAD_TIME_XY", "EST_DELAY_XY", "ARW_GAIN_XY", "HOLD_DRIFT_XY", "EKF_VEL_BIAS_E"} <= model_only
+    assert not model_only & set(names), sorted(model_only & set(names))
+    assert PX4_PARAMETERS <= set(names) and set(EXTRA_PARAMS) <= set(names)
+    assert set(names) == PX4_PARAMETERS | set(EXTRA_PARAMS)
+    for name in ("EST_DELAY_XY", "HOLD_DRIFT_MAX", "ARW_GAIN_Z"):  # nor does utm4d sim --param take them
+        with pytest.raises(ValueError, match="no parameter"):
+            parse_params([f"{name}=0.1"])
 
 
 def test_sim_param_texts_split_into_px4_params_and_extra_params():

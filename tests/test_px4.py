@@ -123,16 +123,19 @@ async def test_enu_ned_two_real_px4_at_different_homes_fly_in_one_frame(px4):
 # The errors of a whole plan per follower on real PX4 (the paper's straight plan). Bounds: what
 # these followers get on real PX4 SITL (README, measured over several flights) with a margin for
 # a loaded machine; the default follower's are its goals (issue 12) with 50 % margin.
+# The velocity followers' time bound: on `single` PX4's own flights spread up to 0.368 s (carrot)
+# and 0.331 s (feedforward) over 6 flights each, flown alone on a pinned core (README table,
+# 2026-12-23); 0.3 s failed the suite on a 0.332 s feedforward flight.
 FOLLOWER_BOUNDS = {  # follower -> (space mean m, time mean s, finish tolerance s)
-    "carrot": (0.45, 0.3, 1.0),
-    "feedforward": (0.45, 0.3, 1.0),
-    "predictive": (0.45, 0.3, 1.0),
+    "carrot": (0.45, 0.5, 1.0),
+    "feedforward": (0.45, 0.5, 1.0),
+    "predictive": (0.45, 0.5, 1.0),
     "trajectory": (0.09, 0.1, 1.0),
     "constant": (0.45, None, None),
 }
 
 
-@pytest.mark.cpu(6)  # 0.6 core measured alone (machine-wide, 2026-12-23); 6 tokens keep CPU-bound tests away (feedforward 0.34 m > 0.3 beside them)
+@pytest.mark.cpu(6)  # 0.6 core measured alone (machine-wide, 2026-12-23); 6 tokens keep CPU-bound tests away (feedforward 0.34 s beside them)
 async def test_a_whole_plan_per_follower_on_real_px4(px4):
     """The paper's straight plan flown by every follower, all at once (one PX4 each): completed,
     the errors within their bounds, the 4D followers on schedule, the default never faster than
@@ -152,6 +155,43 @@ async def test_a_whole_plan_per_follower_on_real_px4(px4):
             assert m["finish_time"] == pytest.approx(plan.waypoints[-1, 3], abs=finish), follower
         if follower == DEFAULT_FOLLOWER:  # never faster than the plan's max speed
             assert m["max_speed_flown"] <= plan.max_speed, m["max_speed_flown"]
+
+
+@pytest.mark.cpu(1)  # one PX4 on the ground, a few hundred small datagrams
+async def test_every_parameter_the_mock_shows_is_real_px4s_with_its_value(px4):
+    """PARAM_REQUEST_READ of every parameter the mock lists, on a freshly booted real PX4 SIH: PX4
+    has each (a model-only term would be unknown there) and reports the mock's default (PX4's
+    multicopter defaults, e.g. RTL_RETURN_ALT 30 m from rc.mc_defaults, not the 60 m of the
+    parameter's own metadata)."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from test_mock_vehicle import RawGcs
+    from utm4d.mock_vehicle import MockConfig, MockVehicle
+
+    inst = px4()
+    gcs = await RawGcs.open(inst.api_port)
+    try:
+        await gcs.wait("HEARTBEAT", timeout=60.0)
+        differ, unknown = {}, []
+        for name, (value, _) in MockVehicle(MockConfig()).params.items():
+            got = None
+            for _ in range(3):  # UDP: ask again if the answer was lost
+                gcs.messages.clear()  # (wait scans what came since; PX4 streams telemetry meanwhile)
+                since = time.monotonic()
+                gcs.mav.param_request_read_send(inst.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, name.encode(), -1)
+                try:
+                    got = await gcs.wait("PARAM_VALUE", lambda m, n=name: m.param_id == n, timeout=1.5, since=since)
+                    break
+                except AssertionError:  # RawGcs.wait: none within the timeout
+                    continue
+            if got is None:
+                unknown.append(name)
+            elif got.param_value != pytest.approx(value, rel=1e-6):
+                differ[name] = (value, got.param_value)
+    finally:
+        gcs.close()
+    assert not unknown, f"the mock lists parameters real PX4 does not answer: {unknown}"
+    assert not differ, f"mock default vs real PX4: {differ}"
 
 
 # ------------------------------------------------------------------------------ the hub, the demo

@@ -392,3 +392,18 @@ def test_catch_up_floor_bounds_the_time_error_from_rest():
     assert fast["time_error_mean_floor"] <= m["time_error"]["mean"] < px4["time_error_mean_floor"]
     carrot = metrics(simulate(plan.waypoints, plan.max_speed, "carrot", seed=0), plan.waypoints)
     assert carrot["time_error"]["mean"] >= 0.9 * px4["time_error_mean_floor"]
+
+
+def test_the_models_prediction_of_a_px4_cell_is_the_mean_over_seeds():
+    """sitl/px4_flights.py --report and sitl/model_table.py predict PX4's mean over flights by the
+    mean over the model's seeds (not their median: the per-seed figures can be skewed), each seed
+    one simulated flight with its own noise."""
+    from utm4d.tracking import predicted_figures, seed_figures
+
+    wp = np.array([[0.0, 0.0, 10.0, 0.0], [30.0, 0.0, 10.0, 10.0], [30.0, 20.0, 12.0, 17.0]])
+    per_seed = seed_figures(wp, 4.0, "carrot", seeds=(0, 1, 2))
+    assert per_seed.shape == (3, 2)
+    one = metrics(simulate(wp, 4.0, "carrot", seed=1), wp)
+    assert tuple(per_seed[1]) == (one["space_error"]["mean"], one["time_error"]["mean"])
+    assert len({tuple(r) for r in per_seed}) == 3  # the seeds differ
+    assert predicted_figures(wp, 4.0, "carrot", seeds=(0, 1, 2)) == pytest.approx(tuple(per_seed.mean(axis=0)))

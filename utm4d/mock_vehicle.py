@@ -33,7 +33,7 @@ import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
 from .options import parse_number_options
-from .vehicle_model import PX4Params, VehicleModel
+from .vehicle_model import PX4_PARAMETERS, PX4Params, VehicleModel
 
 log = logging.getLogger("utm4d.sim")
 
@@ -118,7 +118,7 @@ EXTRA_PARAMS: dict[str, float] = {
     "MPC_LAND_CRWL": 0.3,  # m/s, the last metre of a landing
     "NAV_ACC_RAD": 2.0,
     "COM_FAIL_ACT_T": 5.0,  # s a failsafe holds before its action (RTL: the climb)
-    "RTL_RETURN_ALT": 60.0,  # m above home, the RTL climb
+    "RTL_RETURN_ALT": 30.0,  # m above home, the RTL climb (PX4's multicopter default, rc.mc_defaults)
     "MPC_XY_CRUISE": 5.0,  # m/s, RTL horizontal speed
 }
 #: s from the land detector's ON_GROUND to the auto-disarm, less than COM_DISARM_LAND: PX4's
@@ -128,9 +128,10 @@ LAND_DETECT_LAG = 1.0
 
 
 def _exposed(name: str) -> bool:
-    """Whether the mock shows the :class:`PX4Params` field ``name`` as a PX4 parameter."""
-    return name.isupper() and not name.startswith(("DEAD_", "ATT_", "THR_", "DRIFT_", "GUST_", "GNSS_",
-                                                   "EKF_VEL_BIAS_"))
+    """Whether the mock shows the :class:`PX4Params` field ``name`` as a PX4 parameter: only the
+    fields PX4 has (:data:`PX4_PARAMETERS`), not the model's own terms (dead times, lags, delays,
+    anti-windup, the disturbances, the hold wander, the EKF drift)."""
+    return name in PX4_PARAMETERS
 
 
 def parse_params(items: Sequence[str] | None) -> tuple[PX4Params, dict[str, float]]:
@@ -483,7 +484,8 @@ class MockVehicle:
     def _rtl(self, dt: float) -> None:
         """PX4's return: hold COM_FAIL_ACT_T s (a failsafe's delay; an offboard-loss failsafe whose
         setpoints come back within it returns to offboard, as PX4 SITL does), climb to
-        RTL_RETURN_ALT, fly home at MPC_XY_CRUISE, land there."""
+        RTL_RETURN_ALT (or stay higher if it already was: PX4 does not descend to it), fly home at
+        MPC_XY_CRUISE, land there."""
         m, par = self.model, self.model.params
         pos = m.position
         if self.now - self._mode_since < self.params["COM_FAIL_ACT_T"][0]:
@@ -492,7 +494,7 @@ class MockVehicle:
                 return
             m.step(dt, position_sp=self._hold_sp)
             return
-        ret = self.params["RTL_RETURN_ALT"][0]
+        ret = max(self.params["RTL_RETURN_ALT"][0], float(self._hold_sp[2]))  # _hold_sp: where RTL began
         home_xy = np.zeros(2)
         to_home = home_xy - pos[:2]
         d = float(np.linalg.norm(to_home))

@@ -357,6 +357,30 @@ def table(paths: Sequence[str], seed: int = 0) -> str:
     return "\n".join(lines)
 
 
+#: the seeds the model's prediction of a real-PX4 figure averages over (sitl/px4_flights.py
+#: --report, sitl/model_table.py; 20 keep the prediction's own noise well below PX4's spread)
+MODEL_SEEDS: tuple[int, ...] = tuple(range(20))
+
+
+def seed_figures(waypoints: np.ndarray, max_speed: float, follower: str, seeds: Sequence[int] = MODEL_SEEDS,
+                 params: Any = None) -> np.ndarray:
+    """(len(seeds), 2): the space and time error means (m, s) of the model flying the plan once
+    per seed (:func:`simulate`, :func:`metrics`)."""
+    return np.array([(m["space_error"]["mean"], m["time_error"]["mean"])
+                     for m in (metrics(simulate(waypoints, max_speed, follower, seed=s, params=params), waypoints)
+                               for s in seeds)], dtype=float).reshape(-1, 2)
+
+
+def predicted_figures(waypoints: np.ndarray, max_speed: float, follower: str,
+                      seeds: Sequence[int] = MODEL_SEEDS, params: Any = None) -> tuple[float, float]:
+    """The model's prediction of a real-PX4 cell's figures, the mean over flights of the space and
+    time error means (m, s): the mean over ``seeds`` of the model's own. A mean, like PX4's: the
+    per-seed figures are right-skewed on some plans (a corner met with an unlucky drift), so their
+    median would predict low (until 2026-12-23 the median of seeds 0-9)."""
+    s, t = seed_figures(waypoints, max_speed, follower, seeds, params).mean(axis=0)
+    return float(s), float(t)
+
+
 def catch_up_floor(waypoints: np.ndarray, max_speed: float, *, seed: int = 0, vehicle: str = "px4",
                    rate_hz: float = 20.0, params: Any = None,
                    command_speed: float | None = None) -> dict[str, float]:

@@ -115,6 +115,17 @@ class PX4Params:
     #   swings back (-0.30 at 8 s)
 
 
+#: The :class:`PX4Params` fields that are PX4 parameters (PX4's name, unit and default; a real PX4
+#: SITL reports these values, tests/test_px4.py checks it). The other fields are the model's own
+#: terms: PX4 has no such parameter, so the mock does not list them.
+PX4_PARAMETERS: frozenset[str] = frozenset((
+    "MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN", "MPC_ACC_HOR_MAX", "MPC_ACC_UP_MAX",
+    "MPC_ACC_DOWN_MAX", "MPC_JERK_MAX", "MPC_XY_P", "MPC_Z_P", "MPC_XY_VEL_P_ACC", "MPC_XY_VEL_I_ACC",
+    "MPC_XY_VEL_D_ACC", "MPC_Z_VEL_P_ACC", "MPC_Z_VEL_I_ACC", "MPC_Z_VEL_D_ACC", "MPC_TILTMAX_AIR",
+    "MPC_LAND_SPEED", "MPC_TKO_SPEED", "MC_ROLLRATE_MAX", "MIS_TAKEOFF_ALT", "COM_OF_LOSS_T",
+    "SIH_KDV", "SIH_MASS"))
+
+
 class _Noise:
     """Seeded standard normals drawn in blocks (one generator call per 512 substeps)."""
 
