@@ -157,7 +157,6 @@ async def test_a_whole_plan_per_follower_on_real_px4(px4):
             assert m["max_speed_flown"] <= plan.max_speed, m["max_speed_flown"]
 
 
-@pytest.mark.cpu(1)  # one PX4 on the ground, a few hundred small datagrams
 async def test_every_parameter_the_mock_shows_is_real_px4s_with_its_value(px4):
     """PARAM_REQUEST_READ of every parameter the mock lists, on a freshly booted real PX4 SIH: PX4
     has each (a model-only term would be unknown there) and reports the mock's default (PX4's
