@@ -141,7 +141,7 @@ def main(argv=None) -> int:
     try:
         params = with_params(args.param)
     except ValueError as e:
-        ap.error(f"--param {e}")
+        ap.error(str(e))
     flown, dt = log_stats(args.logs, args.window)
     if not flown:
         ap.error(f"no whole window of {args.window:g} s in the logs")

@@ -89,7 +89,7 @@ def main(argv=None) -> int:
     try:
         params = with_params(args.param)
     except ValueError as e:
-        ap.error(f"--param {e}")
+        ap.error(str(e))
     if args.noise and args.noise < 6:
         ap.error("--noise needs N >= 6 (3 seeds as PX4, 3 as the model)")
     if args.noise and args.only_readme:

@@ -119,7 +119,7 @@ def main(argv=None) -> int:
     try:
         params = with_params(args.param)
     except ValueError as e:
-        ap.error(f"--param {e}")
+        ap.error(str(e))
     if args.from_json:
         saved = [(np.array(r["log"]), {k: tuple(v) for k, v in r["marks"].items()})
                  for f in args.from_json for r in json.loads(f.read_text())]

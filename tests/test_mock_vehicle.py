@@ -230,7 +230,6 @@ async def test_offboard_loss_failsafe_to_return_holding_first_in_the_air(raw):
     assert await gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == M.MAV_RESULT_TEMPORARILY_REJECTED
 
 
-
 async def test_return_climbs_to_rtl_return_alt_but_never_descends_to_it():
     """PX4's return: after the failsafe's hold, climb to RTL_RETURN_ALT (30 m, PX4's multicopter
     default) and fly home there; a drone already higher flies home at its own altitude."""
@@ -250,6 +249,7 @@ async def test_return_climbs_to_rtl_return_alt_but_never_descends_to_it():
                 lowest = min(lowest, v.model.position[2])
         assert v.mode == "LAND", (z0, zs[-1], v.model.position)
         assert lowest == pytest.approx(cruise, abs=1.0) and max(zs) < cruise + 1.5, (z0, lowest, max(zs))
+
 
 async def test_position_setpoint_type_mask_honoured(raw):
     vehicle, gcs = raw

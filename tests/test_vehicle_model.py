@@ -356,7 +356,9 @@ def test_param_texts_set_fields_and_bad_ones_are_named():
     assert with_params(["EKF_VEL_BIAS_PERIOD=0", " SIH_KDV = 2"]) == replace(PX4Params(), EKF_VEL_BIAS_PERIOD=0.0,
                                                                              SIH_KDV=2.0)
     assert with_params([], QUIET) == QUIET
-    for bad, why in (("SIH_KDV", "expected NAME=VALUE"), ("NO_SUCH=1", "expected NAME=VALUE"),
-                     ("SIH_KDV=fast", "'fast' is not a number")):
+    for bad, why in (("SIH_KDV", "--param 'SIH_KDV': expected NAME=VALUE"),
+                     ("NO_SUCH=1", "--param 'NO_SUCH=1': not a utm4d.vehicle_model.PX4Params field"),
+                     ("SIH_KDV=fast", "--param 'SIH_KDV=fast': expected a number"),
+                     ("SIH_KDV=inf", "expected a finite number")):
         with pytest.raises(ValueError, match=why):
             with_params([bad])

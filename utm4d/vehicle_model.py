@@ -44,6 +44,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .options import parse_number_options
+
 G = 9.80665  # m/s^2
 SETPOINT_LATENCY = 0.05  # s, MAVSDK -> PX4 of a setpoint (the rest of the dead time is PX4's response)
 
@@ -496,18 +498,12 @@ def _latest(buf: deque, t: float) -> tuple:
 
 def with_params(items, params: PX4Params | None = None) -> PX4Params:
     """``params`` (default PX4's defaults) with ``NAME=VALUE`` texts applied (the sitl tools'
-    ``--param``); ValueError naming the text when it is not NAME=VALUE, NAME not a field or VALUE
-    not a number."""
-    out = params if params is not None else PX4Params()
-    for text in items:
-        name, eq, value = (x.strip() for x in text.partition("="))
-        if not eq or name not in PX4Params.__dataclass_fields__:
-            raise ValueError(f"{text!r}: expected NAME=VALUE, NAME a PX4Params field")
-        try:
-            out = replace(out, **{name: float(value)})
-        except ValueError:
-            raise ValueError(f"{text!r}: {value!r} is not a number") from None
-    return out
+    ``--param``, parsed as every ``NAME=VALUE`` option is: :func:`utm4d.options.parse_number_options`);
+    ValueError naming the text when it is not NAME=VALUE, NAME not a field or VALUE not a finite
+    number."""
+    values = parse_number_options("--param", items, lambda name: None if name in PX4Params.__dataclass_fields__
+                                  else "not a utm4d.vehicle_model.PX4Params field")
+    return replace(params if params is not None else PX4Params(), **values)
 
 
 # ---------------------------------------------------------------- characterisation
