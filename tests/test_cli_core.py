@@ -193,8 +193,10 @@ def test_resolve_shipped_scenario_round_trips(tmp_path, capsys, method, mode):
     assert list(summary) == [
         "mode", "method", "iterations", "initial_conflicts", "remaining_conflicts", "flown_losses",
         "closest_approach", "mean_deviation", "delayed_plans", "mean_delay", "max_delay", "seconds", "unresolved",
+        "plans_over_max_speed", "plans_over_dynamic_limits",
     ]
     assert summary["remaining_conflicts"] == 0 and summary["unresolved"] == [] and summary["iterations"] >= 1
+    assert summary["plans_over_max_speed"] == 0
     assert summary["mean_deviation"] > 0 and summary["seconds"] >= 0 and summary["mode"] == mode
     assert sorted(p.name for p in out_dir.iterdir()) == sorted(f"{p.id}.yaml" for p in sc.plans)
     # the written plans load and keep their attributes; the flown paths are checked whatever the mode

@@ -274,3 +274,22 @@ def test_predictive_observer_survives_a_link_loss():
     assert e[:, 1].min() < -1.5  # the loss did put it behind schedule
     back = e[np.argmax(np.abs(e[:, 1]) < 0.1), 0]
     assert back - loss[1] < 8.0 and np.abs(e[e[:, 0] > back + 1.0, 1]).max() < 0.3
+
+
+def test_trajectory_follower_clips_a_saturated_descent_alone():
+    """A reference descending faster than the descent limit (or pushed past it by the drift term):
+    the vertical part is clipped alone, the horizontal feed-forward kept (scaling the whole vector
+    slowed a PX4 SITL drone along a revised descent to 1.4-1.8 of 2.4 m/s, 2026-12-24)."""
+    from utm4d.follower import TrajectoryFollower
+
+    wp = np.array([[0.0, 0.0, 20.0, 0.0], [20.0, 0.0, 0.0, 10.0]])  # 2 m/s east, 2 m/s down
+    f = TrajectoryFollower(wp, 5.0, drift_window=0.0, k_int=0.0, start_acc=0.0)
+    p = np.array([10.0, 0.0, 10.0])
+    v = f.command(5.0, p, np.array([2.0, 0.0, -1.5]))
+    assert v[2] == pytest.approx(-f.max_down)
+    assert v[0] == pytest.approx(2.0, abs=1e-6)
+    # 1 m above the plan as well: the horizontal correction is not shortened with the vertical one
+    f2 = TrajectoryFollower(wp, 5.0, drift_window=0.0, k_int=0.0, start_acc=0.0)
+    f2.command(4.95, p - np.array([0.1, 0.0, -0.1]), np.array([2.0, 0.0, -1.5]))
+    f2.command(5.0, p + np.array([-1.0, 0.0, 1.0]), np.array([2.0, 0.0, -1.5]))
+    assert f2.position_setpoint[0] - (p[0] - 1.0) > 1.5  # toward the plan 1 m ahead (and its lead)

@@ -426,7 +426,9 @@ def test_cycle_never_sends_a_drone_below_the_minimum_altitude(mode):
             d = np.linalg.norm(position_at(hi.waypoints, t) - position_at(new, t), axis=1)
             assert d.min() >= DELTA + MARGIN - 0.05
         if floor is None:
-            assert new[:, 2].min() < 0.0  # the paper's rule alone digs in
+            # the paper's rule alone dives toward the ground (under 0 m before the revisions were
+            # made dynamically feasible; the vertical acceleration limits now round the dive off)
+            assert new[:, 2].min() < 1.0
         else:
             assert new[:, 2].min() >= 0.0 and new[:, 2].max() > 3.0 + DELTA  # over hi
     assert HubConfig().min_altitude == 0.0
@@ -772,6 +774,10 @@ def test_serve_cli(tmp_path):
                 url = line.split()[3]
         assert url, lines
         assert any("created tokens file" in ln for ln in lines)
+        # the next line says what the margin covers (issue 25): the default 2 m, the measured errors
+        said = proc.stderr.readline()
+        assert said.startswith("utm4d hub: tracking margin 2 m covers twice the worst tracking error measured on "
+                               "real PX4 SITL"), said
         assert stat.S_IMODE(tokens.stat().st_mode) == 0o600
         r = httpx.get(f"{url}/traffic", timeout=5)
         assert r.status_code == 200 and r.json()["tau"] == 1.0 and r.json()["drones"] == []

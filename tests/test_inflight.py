@@ -164,7 +164,7 @@ def test_cli_demo_bad_options(tmp_path, capsys):
     assert main(["demo", "--plot", str(f)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"utm4d: error: --plot: {f} exists and is not a directory"]
-    assert main(["demo", "--scenario", "4"]) == 2  # argparse's error: one line, exit 2
+    assert main(["demo", "--scenario", "5"]) == 2  # argparse's error: one line, exit 2
     assert "--scenario" in capsys.readouterr().err
 
 

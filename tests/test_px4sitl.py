@@ -88,11 +88,31 @@ def test_instance_numbers_are_claimed_once_each(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("tool", ["px4_flights.py", "px4_steps.py", "px4_cruise_steps.py", "command_replay.py",
-                                  "ulog_estimate.py", "drift_process.py", "drift_fit.py"])
+                                  "ulog_estimate.py", "drift_process.py", "drift_fit.py", "revision_transient.py",
+                                  "demo_errors.py"])
 def test_sitl_python_tools_have_a_command_line(tool):
     r = subprocess.run([sys.executable, str(ROOT / "sitl" / tool), "--help"], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 0 and "usage:" in r.stdout, r.stderr
+
+
+def test_revision_transient_judges_a_flight_against_the_revision_it_flew():
+    """sitl/revision_transient.py's figures on the model's own flight: the hub's splice (the plan
+    kept for the freeze window, then 12.5 m aside), a peak inside the manoeuvre, no stop."""
+    sys.path.insert(0, str(ROOT / "sitl"))
+    import revision_transient as rt
+    from utm4d.tracking import simulate
+
+    rev, change = rt.revision("lateral", 10.0)
+    base = rt.base_plan()
+    kept = base[:, 3] <= change
+    np.testing.assert_array_equal(rev[kept], base[kept])
+    assert np.abs(rev[:, 1]).max() == pytest.approx(rt.PUSH)
+    fig = rt.figures(simulate(base, rt.MAX_SPEED, swap=(10.0, rev), seed=0), rev, change)
+    assert 0.0 < fig["steady_max_m"] < fig["peak_m"] < 1.5 and fig["manoeuvre_s"] == pytest.approx(20.0)
+    assert fig["min_speed"] > 3.0
+    # against the plan it did not fly (the unrevised one) the same flight is 12.5 m off
+    assert rt.figures(simulate(base, rt.MAX_SPEED, swap=(10.0, rev), seed=0), base, change)["peak_m"] > 10.0
 
 
 def test_px4_flights_report_of_no_flights_is_the_header(tmp_path):

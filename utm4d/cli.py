@@ -17,6 +17,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from .kinematics import traffic_over_limits
 from .plans import PlanError, Scenario, load_plans
 
 EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT, EXIT_NO_VEHICLE = 0, 1, 2, 3
@@ -452,6 +453,10 @@ def cmd_resolve(args: argparse.Namespace) -> int:
     delay = (revised.points[revised.offsets[1:] - 1, 3] - traffic.points[traffic.offsets[1:] - 1, 3]
              if traffic.n_plans else np.zeros(0))
     late = delay[delay > 1e-9]
+    # plans written over max_speed, or over PX4's acceleration / jerk limits where the filed plan
+    # (resampled) was within them (utm4d.kinematics)
+    over_speed, over_dyn = traffic_over_limits(revised.points, revised.offsets, revised.max_speed, reference=(
+        traffic.points if revised.points.shape == traffic.points.shape else None))
     summary = {
         "mode": mode,
         "method": args.method,
@@ -466,6 +471,8 @@ def cmd_resolve(args: argparse.Namespace) -> int:
         "max_delay": float(late.max()) if late.size else 0.0,
         "seconds": seconds,
         "unresolved": [u.as_dict() for u in res.unresolved],
+        "plans_over_max_speed": int(over_speed.sum()),
+        "plans_over_dynamic_limits": int(over_dyn.sum()),
     }
     ok = summary["remaining_conflicts"] == 0 and summary["flown_losses"] == 0
     if zones is not None:  # the revised plans against the zones as published (not grown)
@@ -777,6 +784,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
                   + (f"; {_n(len(zones.zones), 'zone')} from {zones.source} (watched; PUT /zones replaces them)"
                      if zones.zones else ""),
                   file=sys.stderr, flush=True)
+            covers, text = hubmod.margin_report(args.margin)
+            print(f"utm4d hub: {'' if covers else 'warning: '}{text}", file=sys.stderr, flush=True)
 
         await server.serve_forever(started)
 
@@ -1126,9 +1135,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_log_level(p, "info")
 
     p = add("demo", cmd_demo, "hub + three mocked PX4 drones in one process: the paper's in-flight tests")
-    p.add_argument("--scenario", type=int, choices=[1, 2, 3], default=2,
+    p.add_argument("--scenario", type=int, choices=[1, 2, 3, 4], default=2,
                    help="1: two drones (Fig. 14); 2: three drones (Fig. 15, default); "
-                        "3: uav0 at constant speed, no re-resolution (Fig. 16)")
+                        "3: uav0 at constant speed, no re-resolution (Fig. 16); "
+                        "4: the ring, eight drones through one point at one instant (flightplans/ring.yaml)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout (live lines on stderr)")
     p.add_argument("--plot", metavar="DIR", default=None, help="write Fig. 14-16 like PNGs, the JSON and flight CSVs here")
     p.add_argument("--seed", type=int, default=0, help="mock vehicles' random seed (default 0)")

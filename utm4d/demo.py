@@ -62,6 +62,7 @@ class ScenarioSpec:
     drones: tuple[str, ...]
     followers: dict[str, str]  # drone id -> follower name (others: DEFAULT_FOLLOWER)
     resolve_once: bool = False  # after the first revision the hub only monitors (moves no waypoint)
+    plans_file: str | None = None  # a packaged scenario file (utm4d/data/inflight) instead of one file per drone
 
 
 SCENARIOS: dict[int, ScenarioSpec] = {
@@ -69,6 +70,8 @@ SCENARIOS: dict[int, ScenarioSpec] = {
     2: ScenarioSpec(2, "three drones, uav2's plan 7.5 s longer", "Fig. 15", ("uav0", "uav1", "uav2"), {}),
     3: ScenarioSpec(3, "as 2, uav0 flies its revision at constant speed, no re-resolution", "Fig. 16",
                     ("uav0", "uav1", "uav2"), {"uav0": "constant"}, resolve_once=True),
+    4: ScenarioSpec(4, "the ring: eight drones through one point at one instant (flightplans/ring.yaml)",
+                    "issue 25", tuple(f"ring{k}" for k in range(8)), {}, plans_file="ring.yaml"),
 }
 
 
@@ -169,6 +172,9 @@ class DemoResult:
                     "finish_error": d.finish_error, "space_error_mean": d.space_error_mean,
                     "space_error_max": d.space_error_max, "time_error_mean": d.time_error_mean,
                     "time_error_max": d.time_error_max, "length_m": d.length_m,
+                    # the plan as registered and the last one flown (x, y, z m ENU, t s plan clock)
+                    "original": self.original[d.id].tolist() if d.id in self.original else None,
+                    "waypoints": self.waypoints[d.id].tolist() if d.id in self.waypoints else None,
                 }
                 for d in self.drones
             ],
@@ -186,10 +192,12 @@ class DemoResult:
 # Plans
 
 
-def default_plans(ids: Sequence[str] = ("uav0", "uav1", "uav2")) -> list[Plan]:
+def default_plans(ids: Sequence[str] = ("uav0", "uav1", "uav2"), plans_file: str | None = None) -> list[Plan]:
     """The in-flight test plans: the packaged copy (``utm4d/data/inflight``), which
-    ``tests/test_inflight.py`` keeps identical to ``flightplans/uav*.yaml``."""
-    by_id = {p.id: p for p in load_plans([DATA_DIR / f"{i}.yaml" for i in ids]).plans}
+    ``tests/test_inflight.py`` keeps identical to ``flightplans/uav*.yaml`` (and
+    ``tests/test_ring.py`` ``flightplans/ring.yaml``, the one-file ``plans_file``)."""
+    files = [DATA_DIR / plans_file] if plans_file else [DATA_DIR / f"{i}.yaml" for i in ids]
+    by_id = {p.id: p for p in load_plans(files).plans}
     return [by_id[i] for i in ids]
 
 
@@ -416,7 +424,7 @@ async def run_demo(config: DemoConfig | None = None, on_event: Callable[[DemoEve
 
     cfg = config or DemoConfig()
     spec = SCENARIOS[cfg.scenario]
-    plans = list(cfg.plans) if cfg.plans is not None else default_plans(spec.drones)
+    plans = list(cfg.plans) if cfg.plans is not None else default_plans(spec.drones, spec.plans_file)
     default_follower = cfg.default_follower or DEFAULT_FOLLOWER
     followers = {p.id: spec.followers.get(p.id, default_follower) for p in plans}
     px4 = cfg.px4 is not None

@@ -820,7 +820,12 @@ class TrajectoryFollower(_CurveFollower):
         dt = 1.0 / self.rate_hz if t_prev is None else min(max(t - t_prev, 0.0), 0.5)
         p_ref, v_ref, a_ref = self.reference(t + self.lead)
         quiet = float(np.linalg.norm(a_ref)) <= self.drift_gate
-        v_ff = self._cap(v_ref + self._drift_rate(t, p, np.asarray(velocity, dtype=float), dt, quiet))
+        # the vertical part clipped alone (its position setpoint keeps the path): scaling the whole
+        # vector to a saturated descent slowed the drone along its plan (PX4 SITL, 2026-12-24: a
+        # -0.5 m/s vertical drift term on a 1.5 m/s descent cut 2.4 m/s to 1.8 m/s, 4.4 m behind)
+        v_ff = v_ref + self._drift_rate(t, p, np.asarray(velocity, dtype=float), dt, quiet)
+        v_ff[2] = min(max(v_ff[2], -self.max_down), self.max_up)
+        v_ff = self._cap(v_ff)
         e_now = self.reference(t)[0] - p  # m, the measured position against the plan now
         if self.k_int > 0:
             # PX4's position loop is P only, on a velocity estimate that drifts from the position's
@@ -833,19 +838,23 @@ class TrajectoryFollower(_CurveFollower):
                 self._integral = _bounded(self._integral + self.k_int * e_now * dt, self.int_limit)
         err = p_ref - p + self.k_pos * e_now + self._integral
         # the velocity PX4 will demand: v_ff + gain * (p_sp - p); shorten the position part so that
-        # it stays within max_speed and the vertical limits (quadratic in the shortening factor)
+        # it stays within the vertical limits (its vertical part alone: a saturated climb or
+        # descent must not stop the horizontal correction) and max_speed (quadratic in the
+        # shortening factor)
         e = self.pos_gain * err
+        alpha_z = 1.0
+        vz = v_ff[2] + e[2]
+        if vz > self.max_up and e[2] > 1e-9:
+            alpha_z = max(0.0, (self.max_up - v_ff[2]) / e[2])
+        elif vz < -self.max_down and e[2] < -1e-9:
+            alpha_z = max(0.0, (-self.max_down - v_ff[2]) / e[2])
+        e = e * np.array([1.0, 1.0, alpha_z])
         alpha = 1.0
         a2, b, c0 = float(e @ e), 2.0 * float(v_ff @ e), float(v_ff @ v_ff) - self.max_speed ** 2
         if a2 > 1e-12 and float((v_ff + e) @ (v_ff + e)) > self.max_speed ** 2:
             disc = b * b - 4 * a2 * c0
             alpha = max(0.0, (-b + math.sqrt(max(disc, 0.0))) / (2 * a2)) if disc >= 0 else 0.0
-        vz = v_ff[2] + alpha * e[2]
-        if vz > self.max_up and e[2] > 1e-9:
-            alpha = min(alpha, max(0.0, (self.max_up - v_ff[2]) / e[2]))
-        elif vz < -self.max_down and e[2] < -1e-9:
-            alpha = min(alpha, max(0.0, (-self.max_down - v_ff[2]) / e[2]))
-        p_sp = p + alpha * err
+        p_sp = p + alpha * err * np.array([1.0, 1.0, alpha_z])
         acc = a_ref + self.drag * v_ff
         self.position_setpoint = p_sp
         self.acceleration_setpoint = acc if self.acceleration else None

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from .plans import Plan, Traffic, atomic_write, dump_yaml
+from .plans import Origin, Plan, Traffic, atomic_write, dump_yaml
 
 # The paper's section 4.1 parameters.
 PAPER_WIDTH = 5000.0  # m, square side of the airspace
@@ -181,3 +181,34 @@ def write_scenario(
     text = json.dumps(doc, separators=(",", ":")) if path.suffix == ".json" else dump_yaml(doc)
     atomic_write({path: text})
     return path
+
+
+# ----------------------------------------------------------------------------------------------
+# The ring (issue 25): drones converging on one point at the same instant
+
+RING_ORIGIN = {"lat": 37.4100, "lon": -6.0000, "alt": 0.0}  # the in-flight tests' origin
+
+
+def ring_plans(n: int = 8, radius: float = 60.0, cruise: float = 4.0, max_speed: float = 5.0,
+               altitude: float = 10.0, t_centre: float = 15.0, tau: float = PAPER_TAU) -> list[Plan]:
+    """``n`` drones evenly spaced on a circle of ``radius`` m (ENU, centre at the origin), each
+    flying straight through the centre to the opposite point at ``cruise`` m/s and ``altitude`` m,
+    all passing the centre at ``t_centre`` s: the hardest meeting a hub can be given (every pair in
+    conflict at one point and instant). Waypoints every ``tau`` s; drone k (id ``ringK``) has
+    priority k (ring7 goes straight, ring0 gives way to all)."""
+    if n < 2 or not (radius > 0 and cruise > 0 and max_speed >= cruise and tau > 0):
+        raise ValueError("ring_plans: needs n >= 2, radius > 0 and 0 < cruise <= max_speed")
+    duration = 2.0 * radius / cruise
+    ts = np.arange(0.0, duration + 1e-9, tau)
+    if duration - ts[-1] > 1e-9:
+        ts = np.append(ts, duration)
+    frac = ts / duration
+    plans = []
+    for k in range(n):
+        a = 2.0 * np.pi * k / n
+        p0 = np.array([radius * np.cos(a), radius * np.sin(a)])
+        xy = p0[None, :] * (1.0 - 2.0 * frac[:, None])
+        wp = np.column_stack([np.round(xy, 6), np.full(ts.shape, altitude), ts + t_centre - radius / cruise])
+        plans.append(Plan(id=f"ring{k}", priority=k, max_speed=float(max_speed), waypoints=wp,
+                          origin=Origin(**RING_ORIGIN)))
+    return plans

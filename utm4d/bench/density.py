@@ -28,6 +28,7 @@ from ..deconfliction import (
     resolve_geometric,
     resolve_timeshift,
 )
+from ..kinematics import traffic_over_limits
 from ..plans import Traffic
 from ..scenarios import ScenarioSpec, random_traffic
 from .common import EXCEEDED, OK, BatteryConfig, _cell3, _fmt, _median, run_budgeted
@@ -159,6 +160,9 @@ def _method_task(method: str, traffic: Traffic, delta: float, tau: float, cell: 
     same = owner[1:] == owner[:-1]
     v = np.linalg.norm(np.diff(pts[:, :3], axis=0), axis=1)[same] / np.diff(pts[:, 3])[same]
     late = delay[delay > 1e-9]
+    same_rows = pts.shape == traffic.points.shape and np.array_equal(offsets, traffic.offsets)
+    over_speed, over_dyn = traffic_over_limits(pts, offsets, traffic.max_speed,
+                                               reference=traffic.points if same_rows else None)
     return {
         "seconds": seconds,
         "iterations": int(res.iterations),
@@ -172,6 +176,10 @@ def _method_task(method: str, traffic: Traffic, delta: float, tau: float, cell: 
         "mean_delay_of_delayed_s": float(late.mean()) if late.size else 0.0,
         "max_delay_s": float(late.max()) if late.size else 0.0,
         "max_speed_ratio": float((v / traffic.max_speed[owner[:-1][same]]).max()) if v.size else 0.0,
+        # plans the resolution left over max_speed, or over PX4's acceleration / jerk limits where
+        # the filed plan was within them (utm4d.kinematics)
+        "plans_over_max_speed": int(over_speed.sum()),
+        "plans_over_dynamic_limits": int(over_dyn.sum()),
     }
 
 
@@ -228,6 +236,8 @@ def _summarise(samples: list[dict], methods: list[str]) -> dict[str, Any]:
                 mean_delay_of_delayed_s=_median(x["mean_delay_of_delayed_s"] for x in done),
                 max_delay_s=max(x["max_delay_s"] for x in done),
                 max_speed_ratio=max(x["max_speed_ratio"] for x in done),
+                plans_over_max_speed=max(x["plans_over_max_speed"] for x in done),
+                plans_over_dynamic_limits=max(x["plans_over_dynamic_limits"] for x in done),
                 seconds_median=_median(x["seconds"] for x in done),
                 seconds_max=max(x["seconds"] for x in done),
                 honest=all((x["reported_left"] == 0) == (x["left"] == 0) for x in done),

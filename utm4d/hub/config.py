@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 from ..deconfliction import DEFAULT_CLEARANCE, DEFAULT_MIN_ALTITUDE
+from ..kinematics import MIN_SEGMENT, DynamicLimits
 
 # Tracking margin (m) added to the safety distance when resolving: what must stay >= delta is the
 # flown distance. The paper's own flown 4D runs came to 8.8-9.3 m with delta = 10 m (section 4.2),
@@ -15,7 +16,9 @@ from ..deconfliction import DEFAULT_CLEARANCE, DEFAULT_MIN_ALTITUDE
 DEFAULT_MARGIN = 2.0
 DEFAULT_HORIZON = 60.0  # s
 DEFAULT_TELEMETRY_PERIOD = 0.5  # s, >= 2 Hz
-SPEED_SLACK = 1.05  # a revision may ask up to 5 % above max_speed (the follower caps it anyway)
+# speed a drone accepts in a revision, relative to its max_speed (drones built before 2026-12-24 took
+# 5 % over; the hub now sends revisions within max_speed itself: utm4d.kinematics)
+SPEED_SLACK = 1.05
 DEFAULT_RETENTION = 300.0  # s a drone that left (landed, disconnected) stays in the hub's memory
 DEFAULT_CONFLICTS_KEPT = 10_000  # closed conflict records kept in memory (all of them are journalled)
 DEFAULT_MAX_DECLARED_PRIORITY = 0  # cap on a drone's own priority when the authority gives none
@@ -67,6 +70,14 @@ class HubConfig:
     # -- UAS geographical zones (issue 16): revisions keep this far from active prohibited zones
     # (outline, floor, ceiling), m; None: delta + margin
     zone_buffer: float | None = None
+    # -- dynamic feasibility of revisions (issue 25): PX4 parameters by name (MPC_ACC_HOR,
+    # MPC_ACC_UP_MAX, MPC_ACC_DOWN_MAX, MPC_JERK_AUTO) that differ from PX4's defaults
+    px4_limits: dict[str, float] = field(default_factory=dict)
+
+    def dynamic_limits(self, max_speed: float) -> DynamicLimits:
+        """What a revision may ask of a drone of this max_speed (m/s): PX4's limits (utm4d.kinematics);
+        no segment shorter than a second, or than tau where the plans are sampled faster."""
+        return replace(DynamicLimits.from_px4_params(max_speed, self.px4_limits), min_segment=min(MIN_SEGMENT, self.tau))
 
     @property
     def clearance_m(self) -> float:

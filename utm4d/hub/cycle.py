@@ -10,16 +10,17 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from ..deconfliction import grid_detector, resolve_continuous, resolve_geometric
 from ..deconfliction.zones import ZoneStage
+from ..kinematics import DynamicLimits, Infeasible, make_feasible
 from ..monitoring import detect_continuous
 from ..plans import MIN_LAST_STEP, SPEED_TOLERANCE, Traffic, position_at
 from ..zones import PROHIBITED, ZoneIndex, merge_events, zone_pieces
-from .config import SPEED_SLACK, HubConfig
+from .config import HubConfig
 
 _UNHEARD_PRIORITY = 2**62  # effective priority of a drone that cannot receive revisions
 REACH = 3.0  # separations: plans closer than this to a conflicting one are resolved with it
@@ -164,7 +165,8 @@ def estimate_all(drones: list["DroneSnapshot"], now: float, horizon: float, tau:
 
 def splice_revision(
     plan: np.ndarray, times: np.ndarray, displacement: np.ndarray, moved: np.ndarray, rejoin: float,
-    delay: np.ndarray | None = None, max_speed: float | None = None,
+    delay: np.ndarray | None = None, max_speed: float | None = None, limits: DynamicLimits | None = None,
+    smooth: bool = True,
 ) -> np.ndarray:
     """The revised plan: ``plan`` (n, 4; plan s) plus the resolution's displacement field.
 
@@ -188,7 +190,26 @@ def splice_revision(
     within ``rejoin`` of a big displacement at its edge (drones converging just inside it) made a
     revision that failed max_speed and was never sent, cycle after cycle, while the conflict came
     closer.
+
+    With ``limits`` the splice is then made dynamically feasible after the last frozen sample
+    (:func:`utm4d.kinematics.make_feasible`: no sliver, within max_speed, acceleration and jerk,
+    the plan's own knots kept); :class:`~utm4d.kinematics.Infeasible` when it cannot be.
+    ``smooth`` False: slivers and max_speed only (acceleration and jerk as the resolver left them).
     """
+    out = _splice_within(plan, times, displacement, moved, rejoin, delay, max_speed)
+    if limits is None or not np.any(moved):
+        return out
+    first = int(np.flatnonzero(moved)[0])
+    t_from = float(times[first - 1]) if first > 0 else float(times[0]) - _SAME_TIME
+    return make_feasible(out, t_from, limits, reference=plan, smooth=smooth)
+
+
+def _splice_within(
+    plan: np.ndarray, times: np.ndarray, displacement: np.ndarray, moved: np.ndarray, rejoin: float,
+    delay: np.ndarray | None, max_speed: float | None,
+) -> np.ndarray:
+    """:func:`splice_revision` before its feasibility stage: the return after the estimate's end
+    stretched until it is within ``max_speed``."""
     if max_speed is None or not np.any(moved) or int(np.flatnonzero(moved)[-1]) + 1 < times.shape[0]:
         return _splice(plan, times, displacement, moved, rejoin, delay)
     limit = max_speed * (1 + SPEED_TOLERANCE)
@@ -299,6 +320,9 @@ class CycleResult:
     # (drone, zone id, hub s of entry, hub s of exit); and those the resolver gave up on
     zone_infringements: list[tuple[int, str, float, float]] = field(default_factory=list)
     zone_unresolved: list[tuple[int, str, str]] = field(default_factory=list)  # (drone, zone id, reason)
+    # revisions sent over PX4's acceleration / jerk limits (smoothed, they would not have separated
+    # the drones, or could not be smoothed): (drone, reason); separation comes first
+    over_limits: list[tuple[int, str]] = field(default_factory=list)
 
 
 def _pair_events(traffic: Traffic, pairs: np.ndarray) -> list[PairEvent]:
@@ -435,6 +459,7 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
                 and (not shared or decides(drones[index[u.plan]], drones[index[u.other]]))
             }
         )
+        splices = {}
         for q, p in enumerate(cluster):
             sl = slice(sub.offsets[q], sub.offsets[q + 1])
             if not moved[sl].any():
@@ -443,14 +468,33 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
             d = drones[k]
             # The plan itself plus the resolution's displacements (not the position-anchored
             # estimate), so the revised span joins the rest of the plan without a jump.
-            result.revised[k] = splice_revision(
-                d.waypoints, est[k][:, 3] - d.schedule_offset, res.points[sl, :3] - est[k][:, :3], moved[sl], cfg.tau,
-                delay=res.points[sl, 3] - est[k][:, 3], max_speed=d.max_speed * SPEED_SLACK,
-            )
+            splices[k] = (d.waypoints, est[k][:, 3] - d.schedule_offset, res.points[sl, :3] - est[k][:, :3],
+                          moved[sl], cfg.tau, res.points[sl, 3] - est[k][:, 3], d.max_speed)
+            result.revised[k], why = _feasible_splice(splices[k], cfg, smooth=True)
+            if why:  # sent all the same: a revision that separates beats none (reported)
+                result.over_limits.append((k, why))
             result.moved_pairs[k] = {e.b if e.a == k else e.a for e in events if k in (e.a, e.b)}
         result.resolved_drones = len(cluster)
         result.zone_unresolved = [(active[cluster[sub.ids.index(u.plan)]], u.zone, u.reason)
                                   for u in res.unresolved if u.zone]
+    # judged on what is sent: the estimates of the revised plans as spliced and made feasible (not
+    # the resolver's own samples), with the plans of the drones left as they are
+    if result.revised:
+        traffic, final = _sent_traffic(drones, result.revised, est, active, traffic, now, cfg)
+        # separation before smoothness: a revision whose smoothed displacement no longer keeps a
+        # pair apart (or out of a zone) is sent unsmoothed (within the speed limits, no sliver),
+        # its acceleration over PX4's limits reported
+        lost, n_lost = _problems(traffic, final, cfg, active, zones)
+        rough, why_rough = {}, {}
+        for k in sorted(lost & set(result.revised) - {k for k, _ in result.over_limits}):
+            rough[k], why_rough[k] = _feasible_splice(splices[k], cfg, smooth=False)
+        if rough:
+            trial = {**result.revised, **rough}
+            t_traffic, t_final = _sent_traffic(drones, trial, est, active, traffic, now, cfg)
+            if _problems(t_traffic, t_final, cfg, active, zones)[1] < n_lost:
+                result.revised, traffic, final = trial, t_traffic, t_final
+                result.over_limits += [(k, why_rough[k] or "over PX4's acceleration / jerk limits: smoothed, "
+                                        "it no longer separated the drones") for k in sorted(rough)]
     if zones is not None:  # what is left inside a zone as published, after the revisions
         real = zones[0].select(zones[0].restriction == PROHIBITED)
         ev = merge_events(zone_pieces(final, traffic.owner, traffic.offsets, np.full(traffic.n_plans, zones[1]), real))
@@ -464,6 +508,46 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
     result.timings = {"estimate": t_est - t0, "detect": t_detect - t_est, "resolve": t_resolve - t_detect,
                       "splice_and_check": t_end - t_resolve}
     return result
+
+
+def _problems(tr: Traffic, pts: np.ndarray, cfg: HubConfig, active: list[int],
+              zones: tuple[ZoneIndex, float] | None) -> tuple[set[int], int]:
+    """Drones (snapshot indices) in loss below the trigger or inside an active prohibited zone, and
+    how many such losses and stays there are."""
+    losses = _continuous_losses(pts, tr, cfg.trigger_m, cfg.tau, active)
+    who = {x for a, b, _, _ in losses for x in (a, b)}
+    stays: set[int] = set()
+    if zones is not None:
+        hits = zone_pieces(pts, tr.owner, tr.offsets, np.full(tr.n_plans, zones[1]),
+                           zones[0].select(zones[0].restriction == PROHIBITED))
+        stays = set(hits.plan.tolist())
+        who |= {active[p] for p in stays}
+    return who, len(losses) + len(stays)
+
+
+def _feasible_splice(args: tuple, cfg: HubConfig, smooth: bool) -> tuple[np.ndarray, str | None]:
+    """:func:`splice_revision` of one drone's resolution within its dynamic limits, and None; when
+    that cannot be, the best it can be (within max_speed, no sliver: ``smooth`` False; else the
+    splice as the resolver made it) and why."""
+    plan, times, disp, moved, rejoin, delay, max_speed = args
+    kw = dict(delay=delay, max_speed=max_speed, limits=cfg.dynamic_limits(max_speed))
+    why = None
+    for level in ((True, False) if smooth else (False,)):
+        try:
+            return splice_revision(plan, times, disp, moved, rejoin, **kw, smooth=level), why
+        except Infeasible as e:
+            why = why or str(e)
+    return splice_revision(plan, times, disp, moved, rejoin, delay=delay, max_speed=max_speed), why
+
+
+def _sent_traffic(drones: list[DroneSnapshot], revised: dict[int, np.ndarray], est: list[np.ndarray],
+                  active: list[int], traffic: Traffic, now: float, cfg: HubConfig) -> tuple[Traffic, np.ndarray]:
+    """The cycle's traffic with each revised drone estimated on the plan it is sent."""
+    keys = sorted(revised)
+    sent = dict(zip(keys, estimate_all([replace(drones[k], waypoints=revised[k]) for k in keys],
+                                       now, cfg.horizon, cfg.tau)))
+    out = Traffic.from_arrays(traffic.ids, traffic.priority, traffic.max_speed, [sent.get(k, est[k]) for k in active])
+    return out, out.points
 
 
 def decides(a: DroneSnapshot, b: DroneSnapshot) -> bool:

@@ -29,7 +29,7 @@ from .. import messages as m
 from ..monitoring import cell_size
 from ..plans import Origin, Plan, PlanError, position_at, validate_waypoints
 from .auth import Authority, Grant, TokenStore, grant
-from .config import SPEED_SLACK, HubConfig
+from .config import HubConfig
 from .cycle import CycleResult, DroneSnapshot, monitoring_cycle
 from .frames import enu_to_frame
 from .journal import Journal
@@ -600,6 +600,8 @@ class Hub:
             self._journal_conflict(rec)
         for k, zone, why in res.zone_unresolved:
             log.warning("drone %s: left in prohibited zone %s: %s", snaps[k].id, zone, why)
+        for k, why in res.over_limits:
+            log.warning("revision for %s sent over its dynamic limits (separation first): %s", snaps[k].id, why)
         journalled = True
         t_journal = time.perf_counter()
         if outbox:
@@ -619,6 +621,7 @@ class Hub:
             "revisions_journalled": journalled,
             "iterations": res.iterations,
             "remaining": res.remaining,
+            "over_dynamic_limits": [{"drone": snaps[k].id, "reason": why} for k, why in res.over_limits],
             "zone_infringements": [
                 {"drone": snaps[k].id, "zone": z, "t_enter": a + self.t_ref, "t_exit": b + self.t_ref}
                 for k, z, a, b in res.zone_infringements
@@ -688,7 +691,7 @@ class Hub:
         """Adopt and journal a revision; the message to send (None: infeasible, not sent)."""
         wp = self._from_hub(d, wp_hub)
         try:
-            validate_waypoints(wp, d.max_speed * SPEED_SLACK, "<revision>", d.id)
+            validate_waypoints(wp, d.max_speed, "<revision>", d.id)  # the cycle keeps it within (utm4d.kinematics)
         except PlanError as e:
             log.error("revision for %s not sent, infeasible: %s", d.id, e)
             for o in others:

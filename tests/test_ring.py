@@ -1,0 +1,84 @@
+"""The ring (issue 25): eight drones through one point at one instant, through the hub.
+
+Fast: the shipped and packaged ring files are ``utm4d.scenarios.ring_plans()``. Slow: ``utm4d
+demo --scenario 4`` on eight mocked PX4s (real MAVLink over UDP, MAVSDK flights, the real hub over
+a WebSocket), and on eight real PX4 SITL when present: every drone completes, the flown distance
+of every pair stays >= delta + 1 m, every plan the hub sent is within the drone's max speed and
+PX4's acceleration and jerk limits, and no drone strays further from its plan than the margin.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from utm4d import demo
+from utm4d.kinematics import DynamicLimits, violations
+from utm4d.plans import load_plans
+from utm4d.scenarios import ring_plans
+
+ROOT = Path(__file__).resolve().parents[1]
+RING = demo.SCENARIOS[4]
+
+
+def test_the_ring_files_are_the_generator():
+    made = ring_plans()
+    for path in (ROOT / "flightplans" / "ring.yaml", demo.DATA_DIR / RING.plans_file):
+        sc = load_plans([path])
+        assert (sc.params.delta, sc.params.tau) == (10.0, 5.0)
+        assert [p.id for p in sc.plans] == [p.id for p in made] == list(RING.drones)
+        for a, b in zip(sc.plans, made):
+            assert (a.priority, a.max_speed, a.origin) == (b.priority, b.max_speed, b.origin)
+            np.testing.assert_allclose(a.waypoints, b.waypoints, atol=1e-6)
+    # every pair meets at the centre at t = 15 s
+    centre = np.array([p.waypoints[3] for p in made])
+    np.testing.assert_allclose(centre[:, :2], 0.0, atol=1e-6)
+    np.testing.assert_allclose(centre[:, 3], 15.0)
+
+
+def check_ring(drones, pairs, flown, original, margin: float) -> None:
+    """The ring's figures (issue 25) on a demo result's parts."""
+    assert [d["id"] for d in drones] == list(RING.drones)
+    assert all(d["status"] == "completed" for d in drones), drones
+    assert sum(d["revisions"] for d in drones) >= 7  # all but ring7 give way
+    for p in pairs:  # the flown distance, from the vehicles' own positions on one plan clock
+        assert p["min_distance"] >= demo.SAFETY_DISTANCE + 1.0, (p, drones)
+    for d in drones:
+        wp = np.asarray(flown[d["id"]])
+        assert violations(wp, DynamicLimits(5.0), reference=np.asarray(original[d["id"]])) == [], d["id"]
+        assert d["space_error_max"] <= margin, d
+
+
+@pytest.mark.slow
+@pytest.mark.cpu(2)
+def test_the_ring_through_the_hub_on_mocked_px4():
+    r = asyncio.run(demo.run_demo(demo.DemoConfig(scenario=4)))
+    doc = json.loads(json.dumps(r.to_dict()))  # what --json prints
+    print(demo.format_result(r))
+    check_ring(doc["drones"], doc["pairs"], {d["id"]: d["waypoints"] for d in doc["drones"]},
+               {d["id"]: d["original"] for d in doc["drones"]}, doc["margin"])
+
+
+@pytest.mark.px4
+@pytest.mark.slow
+@pytest.mark.cpu(8)
+def test_the_ring_through_the_hub_on_eight_real_px4(tmp_path):
+    """The same on eight real PX4 SIH instances (the whole machine: eight autopilots and flights)."""
+    from px4 import px4_build
+
+    build = px4_build()
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    r = subprocess.run([sys.executable, "-m", "utm4d.cli", "demo", "--scenario", "4", "--px4", str(build), "--json"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    doc = json.loads(r.stdout)
+    flown = {d["id"]: d["waypoints"] for d in doc["drones"]}
+    original = {d["id"]: d["original"] for d in doc["drones"]}
+    check_ring(doc["drones"], doc["pairs"], flown, original, doc["margin"])
