@@ -151,3 +151,19 @@ def test_traffic_over_limits_is_per_plan_and_judges_only_what_resolution_added()
     moved[1, 1] = 16.0  # a pushed 16 m aside at its middle knot: sqrt(20^2 + 16^2) / 5 = 5.12 m/s
     speed, dyn = traffic_over_limits(moved, ref.offsets, ref.max_speed, reference=ref.points)
     assert speed.tolist() == [True, False, False] and not dyn.any()
+
+
+def test_a_catch_up_never_squeezes_a_segment_under_the_shortest_and_a_sliver_is_no_plan_knot():
+    """(Found in review.) tau 1 s samples after a slowed descent: the catch-up kept a 0.83 s
+    segment and the revision fell back to the raw splice; and a short segment that merely ends on
+    a plan knot is not the plan's own."""
+    ref = line(np.column_stack([4.0 * np.arange(0, 31, 5.0), np.zeros(7), np.full(7, 10.0)]), np.arange(0, 31, 5.0))
+    rev = np.vstack([ref[:3], line([[44, 0, 8.6], [48, 0, 8.6], [52, 0, 10]], [11, 12, 13]), ref[3:]])
+    lim = DynamicLimits(8.0)
+    out = make_feasible(rev, 10.0, lim, reference=ref)
+    seg = np.diff(out[:, 3])[out[1:, 3] > 10.0 + 1e-9]
+    assert seg.min() >= 1.0 - 1e-9
+    assert violations(out, lim, 10.0, ref) == []
+    ref2 = line([[0, 0, 0], [40, 0, 0], [80, 0, 0]], [0, 10, 20])
+    rev2 = line([[0, 0, 0], [39.6, 0.3, 0], [40, 0, 0], [80, 0, 0]], [0, 9.9, 10, 20])
+    assert any("lasts 0.10 s" in v for v in violations(rev2, lim, reference=ref2))

@@ -60,7 +60,8 @@ def check_ring(drones, pairs, flown, original, margin: float) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.cpu(3)
+@pytest.mark.cpu(8)  # eight vehicles, eight flights and the hub in real time: beside other tests (3 tokens,
+# a fresh-clone dry run, 2026-12-24) ring0 strayed 2.69 m from its plan, 0.73 m alone
 def test_the_ring_through_the_hub_on_mocked_px4():
     r = asyncio.run(demo.run_demo(demo.DemoConfig(scenario=4)))
     doc = json.loads(json.dumps(r.to_dict()))  # what --json prints

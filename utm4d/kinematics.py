@@ -163,8 +163,12 @@ def violations(wp: np.ndarray, lim: DynamicLimits, t_from: float = -math.inf,
         out.append(f"segment {k} ({t[k]:.2f}-{t[k + 1]:.2f} s) asks {pr.speed[k]:.3f} m/s, {vz:+.2f} m/s vertical "
                    f"(max_speed {lim.max_speed:g} m/s, climb {lim.max_climb:g}, descent {lim.max_descent:g} m/s)")
     short = seg_after & (pr.dt < lim.min_segment - _EPS)
-    if reference is not None:
-        short &= ~np.isin(np.round(t[1:], 6), np.round(reference[:, 3], 6))
+    if reference is not None:  # the reference's own short segment (both ends its consecutive knots)
+        rt = np.round(np.asarray(reference, dtype=float)[:, 3], 6)
+        k0 = np.searchsorted(rt, np.round(t[:-1], 6))
+        own = (k0 + 1 < rt.shape[0]) & (rt[np.minimum(k0, rt.shape[0] - 1)] == np.round(t[:-1], 6)) & (
+            rt[np.minimum(k0 + 1, rt.shape[0] - 1)] == np.round(t[1:], 6))
+        short &= ~own
     if short.any():
         k = int(np.argmax(short))
         out.append(f"segment {k} ({t[k]:.2f}-{t[k + 1]:.2f} s) lasts {pr.dt[k]:.2f} s < {lim.min_segment:g} s")
@@ -237,9 +241,11 @@ def _retime(wp: np.ndarray, t_from: float, lim: DynamicLimits, reference: np.nda
         return wp
     own = (_inherited_speed(wp, np.diff(t), reference, lim) if reference is not None
            else np.zeros(t.shape[0] - 1, dtype=bool))
+    dt = np.diff(t)
     d_lim = lim.min_durations(wp, vertical=np.where(own, 1.0, HEADROOM))
-    d_catch = np.minimum(np.diff(t), lim.min_durations(wp, speed=HEADROOM, vertical=HEADROOM))
-    d_min = np.maximum(d_lim, d_catch)
+    d_catch = np.minimum(dt, lim.min_durations(wp, speed=HEADROOM, vertical=HEADROOM))
+    # and no catch-up squeezes a segment under min_segment (one already shorter keeps its length)
+    d_min = np.maximum.reduce([d_lim, d_catch, np.minimum(dt, lim.min_segment)])
     out = wp.copy()
     # forward pass from the last fixed knot: t'_k = C_k + max_{j<=k} (t_j - C_j), C = cumsum of d_min
     seg = d_min[first - 1:]

@@ -70,8 +70,9 @@ class HubConfig:
     # -- UAS geographical zones (issue 16): revisions keep this far from active prohibited zones
     # (outline, floor, ceiling), m; None: delta + margin
     zone_buffer: float | None = None
-    # -- dynamic feasibility of revisions (issue 25): PX4 parameters by name (MPC_ACC_HOR,
-    # MPC_ACC_UP_MAX, MPC_ACC_DOWN_MAX, MPC_JERK_AUTO) that differ from PX4's defaults
+    # -- dynamic feasibility of revisions (issue 25): PX4 parameters by name that differ from PX4's
+    # defaults (utm4d.kinematics.PX4_LIMIT_PARAMETERS: MPC_ACC_HOR, MPC_ACC_UP_MAX, MPC_ACC_DOWN_MAX,
+    # MPC_JERK_AUTO, MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN); for the whole hub (Python API, no CLI option yet)
     px4_limits: dict[str, float] = field(default_factory=dict)
 
     def dynamic_limits(self, max_speed: float) -> DynamicLimits:
