@@ -194,7 +194,8 @@ def test_resolve_shipped_scenario_round_trips(tmp_path, capsys, method, mode):
         "mode", "method", "iterations", "initial_conflicts", "remaining_conflicts", "flown_losses",
         "closest_approach", "mean_deviation", "delayed_plans", "mean_delay", "max_delay", "seconds", "unresolved",
         "plans_over_max_speed", "plans_over_dynamic_limits",
-    ]
+    ] + (["held_plans", "max_hold", "mean_hold", "pads", "stages", "budget_s", "budget_exhausted"]
+         if mode == "continuous" else [])
     assert summary["remaining_conflicts"] == 0 and summary["unresolved"] == [] and summary["iterations"] >= 1
     assert summary["plans_over_max_speed"] == 0
     assert summary["mean_deviation"] > 0 and summary["seconds"] >= 0 and summary["mode"] == mode

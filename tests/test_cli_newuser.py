@@ -332,7 +332,7 @@ def _readme_commands(section: str) -> list[tuple[list[str], str]]:
 OFFLINE = {"detect", "resolve", "track", "import", "export"}
 
 
-@pytest.mark.parametrize("section,expected", [("## The commands", OFFLINE),
+@pytest.mark.parametrize("section,expected", [("## The commands", OFFLINE | {"generate"}),
                                               ("## The first five minutes", OFFLINE | {"bench"})])
 def test_readme_command_examples_run(tmp_path, capsys, monkeypatch, section, expected):
     """The README's examples as a new user types them (the demo lines are the slow tests' job)."""

@@ -383,7 +383,10 @@ def cmd_resolve(args: argparse.Namespace) -> int:
     for comparison. Whatever the mode, the revised plans are checked on the flown paths.
     Prints (``--json``: exactly) ``{"mode", "method", "iterations", "initial_conflicts",
     "remaining_conflicts", "flown_losses", "closest_approach", "mean_deviation", "delayed_plans",
-    "mean_delay", "max_delay", "seconds", "unresolved"}``. All input is validated before anything is
+    "mean_delay", "max_delay", "seconds", "unresolved", "plans_over_max_speed",
+    "plans_over_dynamic_limits"}`` and, continuous mode, ``{"held_plans", "max_hold", "mean_hold",
+    "pads", "stages", "budget_s", "budget_exhausted"}`` (ground holds at shared pads, the stages'
+    counts, the time budget). All input is validated before anything is
     written. Exit 0 when the flown paths keep the separation and the chosen rule has nothing left,
     1 otherwise (the plans are written all the same), 2 bad input.
     """
@@ -406,6 +409,8 @@ def cmd_resolve(args: argparse.Namespace) -> int:
         raise UsageError(f"--max-iterations must be >= 0, got {rounds}")
     if not (args.clearance >= 0 and math.isfinite(args.clearance)):
         raise UsageError(f"--clearance must be a finite number of metres >= 0, got {args.clearance:g}")
+    if args.layers < 0 or args.layers == 1:
+        raise UsageError(f"--layers must be 0 (off) or a whole number >= 2, got {args.layers}")
     out_dir = Path(args.out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise UsageError(f"{out_dir}: -o OUT_DIR exists and is not a directory")
@@ -431,10 +436,27 @@ def cmd_resolve(args: argparse.Namespace) -> int:
     if args.method == "timeshift":
         res = dc.resolve_timeshift(traffic, delta + margin, tau, cell, rounds, detector)
     elif mode == "continuous":
-        res = dc.resolve_continuous(
-            traffic, delta, tau, cell, args.direction, rounds, margin=margin, altitude_limits=limits,
-            clearance=args.clearance, zones=stage,
-        )
+        from .deconfliction.pads import Pad
+        from .progress import StatusLine, is_tty
+
+        pads = [Pad(p.name, p.x, p.y, p.z, p.radius, p.capacity) for p in scenario.pads] or None
+        line = StatusLine(sys.stderr) if is_tty(sys.stderr) else None
+
+        def progress(k: int, pieces: int) -> None:
+            if line is not None:
+                line.update(f"resolve: round {k}, {pieces} loss pieces, {time.perf_counter() - t0:.1f} s "
+                            f"of {args.budget:g} s")
+
+        try:
+            res = dc.resolve_continuous(
+                traffic, delta, tau, cell, args.direction, rounds, margin=margin, altitude_limits=limits,
+                clearance=args.clearance, zones=stage, layers=args.layers,
+                pads=pads if args.max_hold > 0 else False, max_hold=args.max_hold, budget=args.budget,
+                progress=progress,
+            )
+        finally:
+            if line is not None:
+                line.close()
     else:
         res = dc.resolve_geometric(
             traffic, delta, tau, cell, args.direction, rounds, detector, margin=margin, altitude_limits=limits,
@@ -474,6 +496,14 @@ def cmd_resolve(args: argparse.Namespace) -> int:
         "plans_over_max_speed": int(over_speed.sum()),
         "plans_over_dynamic_limits": int(over_dyn.sum()),
     }
+    if mode == "continuous" and res.hold is not None:  # issue 26: ground holds at pads, the stages
+        held = res.hold[res.hold > 1e-9]
+        summary |= {
+            "held_plans": int(held.size), "max_hold": float(held.max()) if held.size else 0.0,
+            "mean_hold": float(held.mean()) if held.size else 0.0,
+            "pads": [r.as_dict() for r in res.pads or []], "stages": dict(res.stages or {}),
+            "budget_s": args.budget, "budget_exhausted": any("time budget" in u.reason for u in res.unresolved),
+        }
     ok = summary["remaining_conflicts"] == 0 and summary["flown_losses"] == 0
     if zones is not None:  # the revised plans against the zones as published (not grown)
         from .zones import detect_zones
@@ -502,6 +532,11 @@ def cmd_resolve(args: argparse.Namespace) -> int:
           f"mean deviation {summary['mean_deviation']:.3f} m; {_n(late.size, 'plan')} delayed"
           + (f" (mean {late.mean():.1f} s, max {late.max():.1f} s)" if late.size else "")
           + f"; wrote {_n(len(plans), 'plan')} to {out_dir}/")
+    for r in res.pads or [] if mode == "continuous" else []:
+        print(f"pad {r.pad}: {_n(r.uses, 'plan')}, {len(r.held)} held on the ground"
+              + (f" (max {max(r.held.values()):.0f} s)" if r.held else "")
+              + f"; take-offs filed {r.filed_spacing:.0f} s apart need {r.takeoff_spacing:.0f} s, landings "
+              f"{r.landing_spacing:.0f} s" + (f"; {len(r.not_held)} not held (over --max-hold)" if r.not_held else ""))
     if mode != "continuous" and len(flown):
         print(f"  the waypoint rule left {_n(len(flown), 'loss')} of separation between the samples: "
               "the default --mode continuous removes them")
@@ -514,6 +549,30 @@ def cmd_resolve(args: argparse.Namespace) -> int:
         where = f"{u.plan}[{u.index}]" + (f" / {u.other}[{u.other_index}]" if u.other else "")
         print(f"  unresolved: {where}: {u.reason} ({u.count} {'event' if u.count == 1 else 'events'})")
     return EXIT_OK if ok else EXIT_FAIL
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    """Write a structured traffic scenario (:mod:`utm4d.structured`) to a YAML or JSON file, atomically."""
+    from . import structured
+    from .scenarios import write_scenario
+
+    if args.n < 1:
+        raise UsageError(f"N must be a whole number >= 1, got {args.n}")
+    pads = None
+    if args.kind == "corridor":
+        traffic = structured.corridor_traffic(args.n, args.seed)
+    elif args.kind == "depot":
+        traffic, pad = structured.depot_traffic(args.n, args.seed)
+        pads = [pad]
+    else:
+        traffic = structured.mixed_speed_traffic(args.n, args.seed)
+    params = {"delta": 50.0, "tau": 5.0}
+    try:
+        path = write_scenario(traffic, args.out, params, pads)
+    except OSError as e:
+        return fail(f"{args.out}: cannot write: {e.strerror or e}", EXIT_FAIL)
+    print(f"wrote {_n(traffic.n_plans, 'plan')} ({args.kind}, seed {args.seed}) to {path}")
+    return EXIT_OK
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -967,17 +1026,36 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continuous mode: revisions aim this far beyond delta + margin, m (default 0.5)")
     p.add_argument("--max-iterations", type=int, default=None,
                    help="resolution rounds at most (default 200 continuous, 100 waypoint rule)")
+    p.add_argument("--budget", type=POSITIVE_S, default=45.0, metavar="S",
+                   help="continuous mode: stop after S s of resolving (the default keeps the whole command within a minute), "
+                        "write the best plans so far and report "
+                        "every pair still in loss (default %(default)g)")
+    p.add_argument("--layers", type=int, default=4, metavar="N",
+                   help="continuous mode: altitude layers by heading for crossing and head-on flows, N sectors "
+                        "(default %(default)s; 0 off)")
+    p.add_argument("--max-hold", type=NONNEGATIVE, default=3600.0, metavar="S",
+                   help="continuous mode: longest ground hold that sequences take-offs and landings at a shared "
+                        "pad (the scenario's pads:, else found), s (default %(default)g; 0: no ground holds)")
     p.add_argument("-o", "--out", dest="out_dir", required=True, metavar="OUT_DIR",
                    help="output directory: OUT_DIR/<id>.yaml per plan (created; written only if all input is valid)")
 
+    p = add("generate", cmd_generate, "write structured traffic: corridors, a delivery depot, mixed speeds")
+    p.add_argument("kind", choices=["corridor", "depot", "mixed"],
+                   help="corridor: 4 crossing corridors, both ways, 8-12 m/s; depot: deliveries from one pad, one "
+                        "every ~6 s; mixed: random legs at 2-18 m/s in a 4 km box (delta 50 m, tau 5 s)")
+    p.add_argument("n", type=int, metavar="N", help="number of plans")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
+    p.add_argument("-o", "--out", required=True, metavar="FILE", help="scenario file to write (.yaml or .json)")
+
     p = add("bench", cmd_bench, "scalability benchmark (paper section 4.1)")
-    p.add_argument("--battery", choices=["uavs", "horizon", "scale", "density", "zones"], default="uavs",
+    p.add_argument("--battery", choices=["uavs", "horizon", "scale", "density", "zones", "structured"], default="uavs",
                    help="uavs / horizon: the paper's Figs. 11-12; scale: 10^3-10^5 UAVs at the paper's density; "
                         "density: 1x, 4x, 16x that density, which resolver leaves losses of the flown paths; "
-                        "zones: 10^3 UAVs x 100 and 10^4 x 1000 prohibited zones (default uavs)")
+                        "zones: 10^3 UAVs x 100 and 10^4 x 1000 prohibited zones; structured: corridors, a "
+                        "delivery depot, mixed speeds (default uavs)")
     p.add_argument("--repeat", "--seeds", dest="repeat", type=_positive_int, default=None,
                    help="seeds (runs) per point, median reported (default 20 uavs/horizon, 3 scale, 5 density/zones)")
-    p.add_argument("--seed", type=int, default=0, help="first random seed (default %(default)s)")
+    p.add_argument("--seed", type=int, default=None, help="first random seed (default 0; structured 100)")
     p.add_argument("--quick", action="store_true", help="fewer and smaller points: a smoke test of a few seconds")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout (every raw sample)")
     p.add_argument("--plot", metavar="DIR", default=None, help="write PNG plots and the JSON here")

@@ -79,6 +79,22 @@ class Params(BaseModel):
     margin: float | None = Field(default=None, ge=0, allow_inf_nan=False, description="tracking margin, m")
 
 
+class PadModel(BaseModel):
+    """A shared take-off and landing pad as written in a scenario's ``pads:`` (ENU m)."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(min_length=1)
+    x: float = Field(allow_inf_nan=False)
+    y: float = Field(allow_inf_nan=False)
+    z: float = Field(default=0.0, allow_inf_nan=False)
+    radius: float = Field(default=10.0, gt=0, allow_inf_nan=False, description="m")
+    capacity: int = Field(default=1, ge=1, description="drones in the pad's column at once")
+
+
+class PadList(BaseModel):
+    pads: list[PadModel]
+
+
 class PlanModel(BaseModel):
     """One plan as written in a file. Waypoints are validated by :func:`_waypoint_array`."""
 
@@ -146,13 +162,14 @@ def _r(v: float) -> float:
 class Scenario:
     plans: list[Plan]
     params: Params = field(default_factory=Params)
+    pads: list[PadModel] = field(default_factory=list)  # declared shared pads (issue 26)
 
 
 # ----------------------------------------------------------------------------------------------
 # Loading and validation
 
 PLAN_KEYS = ("id", "priority", "max_speed", "origin", "start", "waypoints")
-SCENARIO_KEYS = ("plans", "params")
+SCENARIO_KEYS = ("plans", "params", "pads")
 ORIGIN_KEYS = ("lat", "lon", "alt")
 WAYPOINT_KEYS = ("x", "y", "z", "t")
 _EXAMPLES = {  # what to write, for "missing" messages
@@ -374,7 +391,15 @@ def load_document(doc: Any, file: str) -> Scenario:
             params = Params.model_validate(params_doc)
         except ValidationError as e:
             raise _pydantic_error(e, file, None, "params.") from None
-        return Scenario([plan_from_dict(d, file, i) for i, d in enumerate(raw_plans)], params)
+        try:
+            pads = PadList.model_validate({"pads": doc.get("pads") or []}).pads
+        except ValidationError as e:
+            raise _pydantic_error(e, file, None) from None
+        names = [p.name for p in pads]
+        dup = next((n for i, n in enumerate(names) if n in names[:i]), None)
+        if dup is not None:
+            raise PlanError(file, None, f"pads[{names.index(dup, names.index(dup) + 1)}].name", f"duplicate pad name {dup!r}")
+        return Scenario([plan_from_dict(d, file, i) for i, d in enumerate(raw_plans)], params, pads)
     # one plan: a scenario's keys are suggested too (`plan:` -> `plans:`), `params` needs `plans`
     if "params" in doc:
         raise PlanError(file, None, "plans", "missing: a file with params: lists its plans under plans: [...]")
@@ -388,8 +413,16 @@ def load_plans(paths: Sequence[str | os.PathLike]) -> Scenario:
     plans: list[Plan] = []
     params: dict[str, Any] = {}
     seen: dict[str, str] = {}
+    pads: list[PadModel] = []
+    pad_names: dict[str, str] = {}
     for path in _expand(paths):
         sc = load_document(_read_document(path), str(path))
+        for i, pad in enumerate(sc.pads):
+            if pad.name in pad_names:
+                raise PlanError(path, None, f"pads[{i}].name", f"duplicate pad name {pad.name!r} "
+                                f"(first in {pad_names[pad.name]})")
+            pad_names[pad.name] = str(path)
+            pads.append(pad)
         for k, v in sc.params.model_dump(exclude_none=True).items():
             params.setdefault(k, v)
         for i, p in enumerate(sc.plans):
@@ -400,7 +433,7 @@ def load_plans(paths: Sequence[str | os.PathLike]) -> Scenario:
             plans.append(p)
     if not plans:
         raise PlanError(None, None, "plans", "no plans given")
-    return Scenario(plans, Params(**params))
+    return Scenario(plans, Params(**params), pads)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -147,8 +147,10 @@ def traffic_plans(traffic: Traffic) -> list[Plan]:
     ]
 
 
-def scenario_document(traffic: Traffic, params: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The scenario file form: ``{"params": ..., "plans": [...]}`` with ``[x, y, z, t]`` waypoints."""
+def scenario_document(traffic: Traffic, params: dict[str, Any] | None = None,
+                      pads: list[Any] | None = None) -> dict[str, Any]:
+    """The scenario file form: ``{"params": ..., "pads": [...], "plans": [...]}`` with ``[x, y, z, t]``
+    waypoints; ``pads``: :class:`~utm4d.deconfliction.pads.Pad` (name, x, y, z, radius, capacity)."""
     pts = np.round(traffic.points, 6).tolist()
     plans = []
     for p in range(traffic.n_plans):
@@ -164,12 +166,16 @@ def scenario_document(traffic: Traffic, params: dict[str, Any] | None = None) ->
     doc: dict[str, Any] = {}
     if params:
         doc["params"] = dict(params)
+    if pads:
+        doc["pads"] = [{"name": p.name, "x": float(p.x), "y": float(p.y), "z": float(p.z),
+                        "radius": float(p.radius), "capacity": int(p.capacity)} for p in pads]
     doc["plans"] = plans
     return doc
 
 
 def write_scenario(
-    traffic: Traffic, path: str | os.PathLike, params: dict[str, Any] | None = None
+    traffic: Traffic, path: str | os.PathLike, params: dict[str, Any] | None = None,
+    pads: list[Any] | None = None,
 ) -> Path:
     """Write a scenario file (JSON if ``path`` ends in .json, else YAML), atomically.
 
@@ -177,7 +183,7 @@ def write_scenario(
     The file is written to a temporary name beside ``path`` and renamed, so nothing is half-written.
     """
     path = Path(path)
-    doc = scenario_document(traffic, params)
+    doc = scenario_document(traffic, params, pads)
     text = json.dumps(doc, separators=(",", ":")) if path.suffix == ".json" else dump_yaml(doc)
     atomic_write({path: text})
     return path

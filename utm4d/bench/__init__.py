@@ -1,6 +1,7 @@
 """Benchmarks (``utm4d bench``): the paper's scalability analysis (section 4.1) and beyond.
 
-Batteries (all on random straight-line scenarios from :mod:`utm4d.scenarios`), one module each:
+Batteries (random straight-line scenarios from :mod:`utm4d.scenarios`, structured traffic from
+:mod:`utm4d.structured`), one module each:
 
 - :mod:`.small` - ``uavs`` and ``horizon``: the paper's Figs. 11 and 12.
 - :mod:`.scale` - ``scale``: the paper's density, 10^3 ... 10^5 UAVs, each point in a fresh process.
@@ -8,6 +9,8 @@ Batteries (all on random straight-line scenarios from :mod:`utm4d.scenarios`), o
   the flown paths, judged by an independent exact check.
 - :mod:`.zones` - ``zones``: UAS geographical zones among the plans (10^3 UAVs x 100 zones,
   10^4 x 1000): zone detection beside pair detection, resolution with and without zones.
+- :mod:`.structured` - ``structured``: corridors, a delivery depot and mixed speeds
+  (:mod:`utm4d.structured`), the default resolution's losses left, delays, time and peak memory.
 
 Every figure is a median over seeds ``seed, seed + 1, ...``; all raw samples are kept. Slow baselines
 (exhaustive search, time shift) run in a child process with a wall-clock budget and are reported as
@@ -23,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from ..scenarios import ScenarioSpec, random_traffic
-from . import density, scale, small, zones
+from . import density, scale, small, structured, zones
 from .common import (
     BATTERIES,
     ERROR,
@@ -51,7 +54,8 @@ __all__ = [
     "_median_budgeted",
 ]
 
-_MODULES = {"uavs": small, "horizon": small, "scale": scale, "density": density, "zones": zones}
+_MODULES = {"uavs": small, "horizon": small, "scale": scale, "density": density, "zones": zones,
+            "structured": structured}
 
 
 def _warm_up(cfg: BatteryConfig) -> None:
@@ -78,7 +82,9 @@ def run_battery(cfg: BatteryConfig, progress_bar: bool | None = None) -> dict[st
         points, extra = _MODULES[cfg.battery].run(cfg, bar)
     params = asdict(cfg)
     params.pop("points")
-    params.update(speed=10.0, max_speed=20.0, cell_m=[cfg.cell] * 3, timing="time.perf_counter, median over seeds")
+    if cfg.battery != "structured":  # the structured generators set their own speeds (utm4d.structured)
+        params.update(speed=10.0, max_speed=20.0, cell_m=[cfg.cell] * 3)
+    params.update(timing="time.perf_counter, median over seeds")
     return {
         "battery": cfg.battery,
         "params": params,

@@ -30,7 +30,7 @@ from ..scenarios import (
 
 OK, EXCEEDED, SKIPPED, ERROR = "ok", "exceeded_budget", "skipped", "error"
 UNRESOLVED = "unresolved"  # finished but conflicts are left: never reached conflict-free
-BATTERIES = ("uavs", "horizon", "scale", "density", "zones")
+BATTERIES = ("uavs", "horizon", "scale", "density", "zones", "structured")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -73,13 +73,17 @@ DENSITY_MULTIPLES = [1, 4, 16]  # x the paper's 4 UAVs / km^2
 DENSITY_UAVS = 2000
 DENSITY_SEEDS = 5
 DENSITY_METHODS = ["waypoint", "timeshift", "alternating", "continuous"]
+STRUCTURED_POINTS = (("corridor", 100), ("corridor", 400), ("depot", 50), ("depot", 200),
+                     ("mixed", 500), ("mixed", 2000))
+STRUCTURED_QUICK = (("corridor", 40), ("depot", 15), ("mixed", 200))
+STRUCTURED_SEED = 100  # the structured generators were developed on seeds 0-3: report on others
 
 
 def make_config(
     battery: str,
     *,
     repeat: int | None = None,
-    seed: int = 0,
+    seed: int | None = None,
     quick: bool = False,
     max_uavs: int | None = None,
     timeshift_budget: float | None = None,
@@ -95,6 +99,8 @@ def make_config(
     paper's 4 UAVs / km^2) and ``methods``: the density battery's.
     """
     random_phase, climb, chosen = False, 1.0, []
+    if seed is None:
+        seed = STRUCTURED_SEED if battery == "structured" else 0
     if battery == "uavs":
         ns = [10, 30] if quick else UAVS_N
         points = [dict(n_uavs=n, width=PAPER_WIDTH, horizon=PAPER_HORIZON) for n in ns]
@@ -139,6 +145,10 @@ def make_config(
         points = [dict(n_uavs=n, n_zones=z, width=width_for_density(n, SCALE_DENSITY), horizon=PAPER_HORIZON)
                   for n, z in pairs]
         rep = 2 if quick else 5
+        ts_budget, ex_budget = 10.0, 10.0
+    elif battery == "structured":  # issue 26: corridors, a depot, mixed speeds (bench.structured)
+        points = [dict(kind=k, n_uavs=n) for k, n in (STRUCTURED_QUICK if quick else STRUCTURED_POINTS)]
+        rep = 1 if quick else 3
         ts_budget, ex_budget = 10.0, 10.0
     else:
         raise ValueError(f"unknown battery {battery!r}")

@@ -54,7 +54,8 @@ class Resolution:
     changed (position, or time for the time shift), ``iterations`` monitoring/resolution rounds.
     Continuous resolution also reports ``delay`` (P,) s added to each plan's arrival at its last
     waypoint, ``min_distance`` (m, exact closest approach left below the separation, or None) and
-    ``stages`` (how many pushes/delays each stage applied).
+    ``stages`` (how many pushes/delays each stage applied), ``hold`` and ``pads`` (ground holds
+    at shared pads, :mod:`.pads`).
     """
 
     points: np.ndarray
@@ -67,6 +68,8 @@ class Resolution:
     delay: np.ndarray | None = None
     min_distance: float | None = None
     stages: dict[str, int] | None = None
+    hold: np.ndarray | None = None  # (P,) s of ``delay`` spent on the ground before take-off
+    pads: list[Any] | None = None  # one report per shared pad (deconfliction.pads.PadReport)
 
     def revised(self, original: Traffic) -> Traffic:
         """The revised plans as a :class:`Traffic` (ids, priorities and max speeds of ``original``)."""

@@ -5,6 +5,11 @@ interpolated plans, not only the waypoint samples. Every loss of separation betw
 (a *piece*, :mod:`utm4d.monitoring.continuous`) goes through a chain of stages, each applied only
 to what the previous left; a plan pair climbs one stage each round it is still in loss:
 
+0. **Structure** (issue 26), once before the pair stages: take-offs and landings at shared pads
+   sequenced by ground holds (:mod:`.pads`: a departure that would find the pad busy starts
+   later), crossing and head-on flows put on altitude layers by heading, and overtakers within a
+   flow given a passing lane (:mod:`.flows`). Each applies only where the traffic has that
+   structure; the hub (an estimate over the next minute, drones already flying) runs without it.
 1. **Geometric pushes at the closest approach**, keeping arrival times: the lower-priority segment
    (both, half each, at equal priority) is shifted rigidly so that the pair is ``target`` metres
    apart there: along the joining line (``joint``, the paper's rule on the exact closest
@@ -21,7 +26,11 @@ to what the previous left; a plan pair climbs one stage each round it is still i
    first waypoint in conflict), or no move and no delay up to ``max_delay`` separates them
    (boxed in by higher priorities).
 
-One stuck pair never stops the others: every round treats every pair in loss. Re-detection after
+One stuck pair never stops the others: every round treats every pair in loss. A plan is delayed
+at most once a round, for its earliest loss (the others wait a round), and a delay option is
+checked over :data:`PROBE_WINDOW` s after the loss (the next round's detection sees the rest): the
+work grows with the plans, not with pairs x options x delays x segments. ``budget`` (s) ends the
+rounds early; every pair still in loss is then reported, "the time budget ran out". Re-detection after
 each round is incremental (:class:`~utm4d.monitoring.LossMonitor`) and exact.
 
 Hysteresis: losses are detected below ``trigger`` (default the separation) and pushed to
@@ -33,7 +42,8 @@ Deterministic: the same input gives the same output (no randomness, stable order
 
 from __future__ import annotations
 
-from typing import Any
+import time
+from typing import Any, Callable
 
 import numpy as np
 
@@ -50,6 +60,8 @@ from .common import (
     z_band,
 )
 from .feasibility import apply_feasible
+from .flows import DEFAULT_LAYERS, lane_moves, layer_moves
+from .pads import DEFAULT_MAX_HOLD, sequence_pads
 from .waypoint import aggregate, pair_weights
 
 DEFAULT_CLEARANCE = 0.5  # m beyond the protected separation that revisions aim for (hysteresis)
@@ -63,6 +75,9 @@ SOFT_ROUNDS = 2  # rounds of pushes for a pair left only inside the clearance ba
 TIME_ROUNDS = 3  # rounds of the time stage before a pair is reported unresolved
 SLOW_BACK = (0, 1, 2, 4, 8)  # the time stage slows the segment ending this many waypoints before the loss
 MAX_FIRST_GAIN = 4.0  # a segment with one fixed end moves its other end by at most this x the push
+PROBE_WINDOW = 120.0  # s after a loss over which a delay option is checked for new losses (the
+# rest of the plan is checked by the next round's detection: the resolution is iterative)
+LAYER_PASSES = 2  # passes of the layer stage before the pair stages
 PUSH_KINDS = ("joint", "perpendicular", "horizontal", "vertical")
 
 # the stage sequence of a plan pair, per --direction
@@ -200,11 +215,20 @@ def _time_candidates(
 
 def _probe_segments(
     points: np.ndarray, offsets: np.ndarray, mover: np.ndarray, first: np.ndarray, delay: np.ndarray,
+    until: np.ndarray | None = None,
 ) -> tuple[Segments, np.ndarray]:
     """The changed segments of every delay option (rows ``first``.. of ``mover`` later by ``delay``):
-    segments from row max(first - 1, 0) on. Returns them and the option index of each."""
+    segments from row max(first - 1, 0) on, up to the one that starts at or before ``until`` (s,
+    per option, original times; default the plan's end). Returns them and the option index of each."""
     start = offsets[mover] + np.maximum(first - 1, 0)
     end = offsets[mover + 1] - 1  # last row
+    if until is not None:  # the rows up to the first starting after ``until``, kept in the plan
+        t = points[:, 3]
+        base = float(t.min()) if t.size else 0.0
+        span = float(t.max() - base) + 1.0 if t.size else 1.0
+        key = np.arange(offsets.shape[0] - 1).repeat(np.diff(offsets)) * span + (t - base)
+        last = np.searchsorted(key, mover * span + np.clip(until - base, 0.0, span - 1.0), side="right")
+        end = np.clip(last, start + 1, end)
     n_seg = end - start
     opt = np.repeat(np.arange(mover.shape[0]), n_seg)
     local = np.arange(opt.shape[0]) - np.repeat(np.cumsum(n_seg) - n_seg, n_seg)
@@ -236,6 +260,11 @@ def resolve_continuous(
     max_delay: float = DEFAULT_MAX_DELAY,
     allow_delay: bool = True,
     zones: Any = None,
+    layers: int = DEFAULT_LAYERS,
+    pads: Any = None,
+    max_hold: float = DEFAULT_MAX_HOLD,
+    budget: float | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> Resolution:
     """Resolve every loss of separation of the interpolated plans (see the module docstring).
 
@@ -253,6 +282,9 @@ def resolve_continuous(
     ``remaining`` the (segment-start row) pairs of the pieces left, ``delay`` per plan,
     ``min_distance`` of what is left, ``stages`` counts of pushes and delays applied.
     """
+    deadline = None if budget is None else time.perf_counter() + float(budget)
+    if budget is not None and not (budget > 0 and np.isfinite(budget)):
+        raise ValueError(f"budget must be a positive number of seconds, got {budget!r}")
     if direction not in DIRECTIONS:
         raise ValueError(f"direction must be one of {', '.join(DIRECTIONS)}, got {direction!r}")
     if not (safety_distance > 0 and tau > 0 and margin >= 0 and clearance >= 0):
@@ -289,13 +321,30 @@ def resolve_continuous(
     # two is left alone)
     monitor = LossMonitor(points, owner, offsets, target, tau, cell)
     initial = merge_pieces(_below(monitor.pieces, trig), {})
+    # -- stage 0: take-offs and landings at shared pads sequenced by ground holds (.pads) ---------
+    may_hold = start_later & ~(frozen[offsets[:-1]] if n else np.zeros(n_plans, dtype=bool))
+    hold, pad_reports = (sequence_pads(points, offsets, traffic.ids, prio, may_hold, target, pads, max_hold)
+                         if pads is not False else (np.zeros(n_plans), []))
+    if hold.any():
+        points[:, 3] += hold[owner]
+        delay += hold
+        monitor.update(points, np.flatnonzero(hold[owner] != 0.0))
     book = _PairBook()
-    stages = {k: 0 for k in PUSH_KINDS} | {"delay": 0}
+    stages = {"hold": int(np.count_nonzero(hold)), "layer": 0, "lane": 0} | {k: 0 for k in PUSH_KINDS} | {"delay": 0}
     rounds = retries = 0
+    # -- stage 0: crossing and head-on flows to their heading's layer, passing lanes (.flows) -----
+    if layers >= 2 and direction == "joint":
+        _flow_stage(traffic, points, monitor, fixed, trig, target, layers, band, stages)
     # -- hook: UAS geographical zones (deconfliction.zones.ZoneStage) ----------------------------
     zone_open = zones is not None and zones.start(traffic, points, frozen, fixed, band, start_later, delays, stages)
+    out_of_time = False
     while (len(monitor.pieces) or zone_open) and rounds < max_iterations:
+        if deadline is not None and time.perf_counter() > deadline:
+            out_of_time = True
+            break
         pc = monitor.pieces
+        if progress is not None:
+            progress(rounds, len(pc))
         key = pc.a * n_plans + pc.b
         ukeys, _, inv = unique_inverse(key)
         closest = np.full(ukeys.shape[0], np.inf)
@@ -340,7 +389,7 @@ def resolve_continuous(
             tq = np.flatnonzero(timing)
             rows_changed, tried = _time_stage(
                 traffic, points, pc, inv, ukeys, tq, frozen, start_later, delays, target, trig,
-                monitor, delay, touched, n_plans,
+                monitor, delay, touched, n_plans, deadline,
             )
             book.tries[slot[tq[tried]]] += 1
             if rows_changed.size:
@@ -371,7 +420,8 @@ def resolve_continuous(
             monitor.update(points, unique_sorted(np.concatenate(changed)))
     pc = _below(monitor.pieces, trig)
     left = merge_pieces(pc, {})
-    unresolved = _describe(traffic, points, left, pc, book, frozen, fixed, infeasible, rounds, n_plans)
+    unresolved = _describe(traffic, points, left, pc, book, frozen, fixed, infeasible, rounds, n_plans,
+                           budget if out_of_time else None, pad_reports)
     if zones is not None:  # hook: what is left inside a prohibited zone, and why
         unresolved += zones.finish(points)
     remaining = np.stack(unique_pairs(pc.ia, pc.ib, n, ordered=False), axis=1)
@@ -379,7 +429,39 @@ def resolve_continuous(
     return Resolution(
         points, rounds, remaining, unresolved, moved, offsets.copy(), len(initial),
         delay=delay, min_distance=float(pc.distance.min()) if len(pc) else None, stages=stages,
+        hold=hold, pads=pad_reports,
     )
+
+
+def _flow_stage(traffic: Traffic, points: np.ndarray, monitor: LossMonitor, fixed: np.ndarray, trig: float,
+                 target: float, layers: int, band: tuple[float, float] | None, stages: dict[str, int]) -> None:
+    """Put the plans of crossing and head-on flows on their heading's layer, then give overtakers
+    within a flow a passing lane (:mod:`.flows`), in place; :data:`LAYER_PASSES` passes of each (a
+    plan moved in one pass may show the next its flow)."""
+    done = np.zeros(traffic.n_plans, dtype=bool)
+    for _ in range(LAYER_PASSES):
+        pc = _below(monitor.pieces, trig)
+        rows, z = layer_moves(points, traffic.offsets, traffic.owner, traffic.priority, traffic.max_speed,
+                              fixed, pc.ia, pc.ib, target, layers=layers, band=band, done=done)
+        if rows.size == 0:
+            break
+        points[rows, 2] = z
+        plans = np.unique(traffic.owner[rows])
+        done[plans] = True
+        stages["layer"] += int(plans.size)
+        monitor.update(points, unique_sorted(rows))
+    lane = np.zeros(traffic.n_plans, dtype=bool)
+    for _ in range(LAYER_PASSES):
+        pc = _below(monitor.pieces, trig)
+        rows, xy = lane_moves(points, traffic.offsets, traffic.owner, traffic.priority, traffic.max_speed,
+                              fixed, pc.ia, pc.ib, pc.t_start, pc.t_min, pc.t_end, target, done=lane)
+        if rows.size == 0:
+            return
+        points[rows, :2] = xy
+        plans = np.unique(traffic.owner[rows])
+        lane[plans] = True
+        stages["lane"] += int(plans.size)
+        monitor.update(points, unique_sorted(rows))
 
 
 def _below(pc: Pieces, threshold: float) -> Pieces:
@@ -505,22 +587,31 @@ def _evaluate_delays(
     n_losses = np.zeros(n_opt, dtype=np.int64)
     if n_opt == 0:
         return opt_of, o_mover, o_first, o_delay, score, n_losses
-    probe, seg_opt = _probe_segments(points, offsets, o_mover, o_first, o_delay)
+    probe, seg_opt = _probe_segments(points, offsets, o_mover, o_first, o_delay,
+                                     until=t_loss[opt_of] + PROBE_WINDOW)
     hit = _partner_hits(points, owner, offsets, probe, partner[opt_of][seg_opt], monitor, target)
     hits_partner = np.zeros(n_opt, dtype=bool)
     hits_partner[seg_opt[hit]] = True
-    keep = np.flatnonzero(~hits_partner[seg_opt])  # probe segments of options that clear the partner
+    # of the options that clear the partner, only the smallest delay of each (entry, slowed row) is
+    # probed against every other plan (the batch's larger ones would only wait longer where the
+    # smallest is not clean: they are tried by the next batch's smallest)
+    clears = np.flatnonzero(~hits_partner)
+    o = clears[np.lexsort((o_delay[clears], o_first[clears], opt_of[clears]))]
+    lead = o[np.r_[True, (opt_of[o][1:] != opt_of[o][:-1]) | (o_first[o][1:] != o_first[o][:-1])]] if o.size else o
+    probed = np.zeros(n_opt, dtype=bool)
+    probed[lead] = True
+    keep = np.flatnonzero(probed[seg_opt])
     if keep.size:
         found = monitor.probe(probe.take(keep), threshold=trigger)
         n_losses = np.bincount(seg_opt[keep][found.sa], minlength=n_opt)
-        score = np.where(hits_partner, 2, np.where(n_losses == 0, 0, 1))
+        score = np.where(hits_partner | ~probed, 2, np.where(n_losses == 0, 0, 1))
     return opt_of, o_mover, o_first, o_delay, score, n_losses
 
 
 def _time_stage(
     traffic: Traffic, points: np.ndarray, pc: Pieces, inv: np.ndarray, ukeys: np.ndarray, pairs: np.ndarray,
     frozen: np.ndarray, start_later: np.ndarray, delays: np.ndarray, target: float, trigger: float,
-    monitor: LossMonitor, delay: np.ndarray, touched: np.ndarray, n_plans: int,
+    monitor: LossMonitor, delay: np.ndarray, touched: np.ndarray, n_plans: int, deadline: float | None = None,
 ) -> np.ndarray:
     """Delay the lower-priority plan of each pair in ``pairs`` (indices into ``ukeys``), in place.
 
@@ -550,12 +641,19 @@ def _time_stage(
             mv.append(m)
             other.append(pb if m == pa else pa)
     mv_pair, mv, other = np.asarray(mv_pair), np.asarray(mv, dtype=np.int64), np.asarray(other, dtype=np.int64)
+    # a plan is delayed at most once a round: each mover is probed for its earliest loss only (the
+    # others wait for the next round), so the options grow with the plans, not with the pairs
+    o = np.lexsort((mv_pair, t_first[mv_pair], mv))
+    lead = o[np.r_[True, mv[o][1:] != mv[o][:-1]]] if mv.size else o
+    deferred = np.ones(pairs.shape[0], dtype=bool)
+    deferred[mv_pair[lead]] = False
+    mv_pair, mv, other = mv_pair[lead], mv[lead], other[lead]
     # delays in batches of increasing size: a pair with a clean option stops looking further
     cols: list[list[np.ndarray]] = [[], [], [], [], [], []]
     pending = np.ones(pairs.shape[0], dtype=bool)
     for batch in np.array_split(delays, max(1, -(-delays.size // DELAY_BATCH))):
         e = pending[mv_pair]
-        if not e.any():
+        if not e.any() or (deadline is not None and cols[0] and time.perf_counter() > deadline):
             break
         got = _evaluate_delays(points, traffic.owner, offsets, frozen, start_later, mv[e], other[e],
                                t_first[mv_pair[e]], batch, target, trigger, monitor)
@@ -566,7 +664,7 @@ def _time_stage(
         pending[pair_of[score == 0]] = False
     tried = np.zeros(pairs.shape[0], dtype=bool)
     if not cols[0] or sum(c.size for c in cols[0]) == 0:
-        return np.empty(0, dtype=np.int64), ~tried
+        return np.empty(0, dtype=np.int64), ~deferred
     pair_of_opt, o_mover, o_first, o_delay, score_clean, n_losses = (np.concatenate(c) for c in cols)
     # per pair: (clean, then fewest other losses, then smallest delay, then option order)
     order = np.lexsort((np.arange(o_mover.shape[0]), o_delay, n_losses, score_clean, pair_of_opt))
@@ -575,6 +673,7 @@ def _time_stage(
     rows_changed = []
     tried[pair_of_opt[best]] = score_clean[best] == 2  # nothing separates it now
     tried[np.setdiff1d(np.arange(pairs.shape[0]), pair_of_opt)] = True  # no option at all
+    tried[deferred] = False
     for k in best.tolist():
         if score_clean[k] == 2:
             continue  # try again next round
@@ -594,7 +693,8 @@ def _time_stage(
 
 def _describe(
     traffic: Traffic, points: np.ndarray, left: Any, pc: Pieces, book: _PairBook, frozen: np.ndarray,
-    fixed: np.ndarray, infeasible: np.ndarray, rounds: int, n_plans: int,
+    fixed: np.ndarray, infeasible: np.ndarray, rounds: int, n_plans: int, budget: float | None = None,
+    pad_reports: list | None = None,
 ) -> list[Unresolved]:
     """One :class:`Unresolved` per plan pair still in loss: where they are closest, and why."""
     ids, prio, offsets = traffic.ids, traffic.priority, traffic.offsets
@@ -628,8 +728,13 @@ def _describe(
             boxed = f" (boxed in by higher-priority {higher})" if higher else ""
             reason = (f"{where}: no push within max_speed and no delay up to "
                       f"{DELAYS[-1]:g} s x {TIME_ROUNDS} separates them{boxed}")
+        elif budget is not None:
+            reason = f"{where}, still in loss when the time budget of {budget:g} s ran out ({rounds} rounds)"
         else:
             reason = f"{where}, still in loss after {rounds} rounds"
+        pad = next((r for r in pad_reports or () if ids[a] in r.not_held or ids[b] in r.not_held), None)
+        if pad is not None:
+            reason += f" ({pad.reason()})"
         out.append(Unresolved(
             plan=ids[a], index=int(ia - offsets[a]), other=ids[b], other_index=int(ib - offsets[b]),
             reason=reason, count=count, time=float(tm), distance=float(d),

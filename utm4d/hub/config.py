@@ -44,6 +44,9 @@ class HubConfig:
     # (what is flown between waypoints); "waypoint": the paper's waypoint rule only.
     mode: str = "continuous"
     max_iterations: int = 100
+    # s of computing the resolver may take per cycle (issue 26: the cycle's deadline; the pairs
+    # still in loss then are left for the next cycle, reported); None: 0.6 tau
+    cycle_budget: float | None = None
     telemetry_period: float = DEFAULT_TELEMETRY_PERIOD  # s, asked of the drones
     telemetry_stale: float = 2.0  # s; older samples no longer anchor the estimate
     register_timeout: float = 5.0  # s to send `register` after connecting
@@ -79,6 +82,10 @@ class HubConfig:
         """What a revision may ask of a drone of this max_speed (m/s): PX4's limits (utm4d.kinematics);
         no segment shorter than a second, or than tau where the plans are sampled faster."""
         return replace(DynamicLimits.from_px4_params(max_speed, self.px4_limits), min_segment=min(MIN_SEGMENT, self.tau))
+
+    @property
+    def cycle_budget_s(self) -> float:
+        return 0.6 * self.tau if self.cycle_budget is None else float(self.cycle_budget)
 
     @property
     def clearance_m(self) -> float:

@@ -368,13 +368,17 @@ def _resolve(traffic: Traffic, cfg: HubConfig, frozen: np.ndarray, zones: ZoneSt
     :func:`splice_revision`); an estimate's first sample is the drone now (frozen) and its last the
     horizon, not a landing, so no end is pinned, and no plan starts later (its first sample after
     the freeze window is frozen as the boundary). ``zones`` (continuous mode): the plans also kept
-    out of the active prohibited zones.
+    out of the active prohibited zones. The structure stages (altitude layers, pad sequencing:
+    :mod:`utm4d.deconfliction.flows`, :mod:`~utm4d.deconfliction.pads`) are strategic, for plans
+    before take-off (``utm4d resolve``), not for an estimate over the next minute: off here. The
+    resolver stops at ``cycle_budget`` s (the cycle's deadline), what is left waits for the next cycle.
     """
     common = dict(cell=cfg.cell, direction=cfg.direction, max_iterations=cfg.max_iterations, frozen=frozen,
                   margin=cfg.margin, altitude_limits=(cfg.min_altitude, cfg.max_altitude))
     if cfg.mode == "continuous":
         return resolve_continuous(traffic, cfg.safety_distance, cfg.tau, **common, clearance=cfg.clearance_m,
-                                  trigger=cfg.trigger_m, pin_ends=False, may_start_later=False, zones=zones)
+                                  trigger=cfg.trigger_m, pin_ends=False, may_start_later=False, zones=zones,
+                                  layers=0, pads=False, budget=cfg.cycle_budget_s)
     separation = cfg.safety_distance + cfg.margin
     return resolve_geometric(traffic, cfg.safety_distance, cfg.tau, **common,
                              detector=grid_detector(traffic, separation, cfg.tau, cfg.cell))
