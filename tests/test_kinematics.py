@@ -167,3 +167,62 @@ def test_a_catch_up_never_squeezes_a_segment_under_the_shortest_and_a_sliver_is_
     ref2 = line([[0, 0, 0], [40, 0, 0], [80, 0, 0]], [0, 10, 20])
     rev2 = line([[0, 0, 0], [39.6, 0.3, 0], [40, 0, 0], [80, 0, 0]], [0, 9.9, 10, 20])
     assert any("lasts 0.10 s" in v for v in violations(rev2, lim, reference=ref2))
+
+
+# -- per-drone limits from the authority (issue 25) -----------------------------------------------
+
+
+def test_a_drone_s_own_px4_limits_come_from_the_tokens_file_and_survive_rewrites(tmp_path):
+    from utm4d.hub import add_drone, read_tokens
+    from utm4d.hub.auth import Authority, grant
+
+    p = tmp_path / "tokens.yaml"
+    p.write_text("slow: {token: 0123456789abcdef, px4: {MPC_Z_VEL_MAX_DN: 0.6, MPC_ACC_HOR: 2}}\n")
+    assert read_tokens(p)["slow"].px4 == {"MPC_Z_VEL_MAX_DN": 0.6, "MPC_ACC_HOR": 2.0}
+    add_drone(p, "other")  # rewrites the file: the entry keeps its limits
+    a = read_tokens(p)["slow"]
+    assert a.px4 == {"MPC_Z_VEL_MAX_DN": 0.6, "MPC_ACC_HOR": 2.0} and not a.plain
+    assert grant(a, 0, 5.0, 4.0, 0).px4 == {"MPC_Z_VEL_MAX_DN": 0.6, "MPC_ACC_HOR": 2.0}
+    assert grant(Authority("0123456789abcdef"), 0, 5.0, 4.0, 0).px4 == {}
+    for bad, needle in (("{MPC_FOO: 1}", "px4: not a PX4 limit utm4d uses: MPC_FOO"),
+                        ("{MPC_ACC_HOR: -1}", "px4: max_acc_hor must be a positive number"),
+                        ("{MPC_ACC_HOR: fast}", "px4: expected a mapping of PX4 parameter names to numbers"),
+                        ("3", "px4: expected a mapping")):
+        p.write_text(f"slow: {{token: 0123456789abcdef, px4: {bad}}}\n")
+        with pytest.raises(ValueError, match=needle.replace("(", r"\(")) as e:
+            read_tokens(p)
+        assert "0123456789abcdef" not in str(e.value) and "\n" not in str(e.value)
+    cfg = HubConfig(px4_limits={"MPC_Z_VEL_MAX_DN": 1.0, "MPC_ACC_HOR": 2.5})
+    lim = cfg.dynamic_limits(5.0, {"MPC_Z_VEL_MAX_DN": 0.6})  # the drone's own over the hub's
+    assert (lim.max_descent, lim.max_acc_hor, lim.max_climb) == (0.6, 2.5, 3.0)
+
+
+def test_the_hub_keeps_each_drone_s_revisions_within_its_own_vertical_limits():
+    """The ring resolved vertically: ring0's revisions climb and descend; with its own slower
+    limits (from the authority) they do so within them, where with PX4's defaults they do not."""
+    own = {"MPC_Z_VEL_MAX_UP": 1.0, "MPC_Z_VEL_MAX_DN": 0.6}
+    cfg = HubConfig(safety_distance=10.0, tau=5.0, horizon=60.0, margin=2.0, direction="vertical")
+
+    def ring0_rates(px4):
+        plans = [p.waypoints.copy() for p in ring_plans()]
+        rates = []
+        for step in range(-4, 8):
+            now = 5.0 * step
+            snaps = [DroneSnapshot(f"ring{k}", k, 5.0, wp, 0.0, position_at(wp, now) if now >= wp[0, 3] else None,
+                                   True, px4_limits=px4 if k == 0 else None) for k, wp in enumerate(plans)]
+            res = monitoring_cycle(snaps, now, cfg)
+            for k, wp in res.revised.items():
+                if k == 0:
+                    after = wp[1:, 3] > now + cfg.freeze_s + 1e-6
+                    rates.append((np.diff(wp[:, 2]) / np.diff(wp[:, 3]))[after])
+                    assert violations(wp, cfg.dynamic_limits(5.0, px4), now + cfg.freeze_s, plans[k]) == []
+                plans[k] = wp
+        return np.concatenate(rates) if rates else np.zeros(0)
+
+    default = ring0_rates(None)
+    assert default.size and (default.max() > 0.8 * own["MPC_Z_VEL_MAX_UP"] + 1e-6
+                             or default.min() < -0.8 * own["MPC_Z_VEL_MAX_DN"] - 1e-6)
+    slow = ring0_rates(own)
+    assert slow.size and np.abs(slow).max() > 0.05  # it still moves vertically
+    assert slow.max() <= own["MPC_Z_VEL_MAX_UP"] * (1 + 1e-6)
+    assert slow.min() >= -own["MPC_Z_VEL_MAX_DN"] * (1 + 1e-6)

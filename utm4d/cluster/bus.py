@@ -404,6 +404,7 @@ class PlanRecord:
     declared: dict[str, Any] = field(default_factory=dict)
     overridden: list[dict[str, Any]] = field(default_factory=list)
     history: list[list[Any]] = field(default_factory=list)  # [[revision, issued_at]] of revisions, last 32
+    px4_limits: dict[str, float] = field(default_factory=dict)  # the authority's PX4 limits for it (hub.auth)
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)

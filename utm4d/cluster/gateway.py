@@ -142,7 +142,7 @@ class Gateway(ClusterMember):
                 id=d.id, priority=d.priority, max_speed=d.max_speed, origin=d.origin.model_dump() if d.origin else None,
                 epoch=d.epoch, waypoints=d.waypoints.tolist(), revision=revision, registration=d.registration,
                 registered_at=d.registered_at, declared=d.declared, overridden=d.overridden,
-                history=(base.history if base else [])[-HISTORY_KEPT:],
+                history=(base.history if base else [])[-HISTORY_KEPT:], px4_limits=dict(d.px4_limits),
             )
             rev = await self.bus.cas(DRONES, key, rec.to_json(), got[1] if got else None)
             if rev is not None:

@@ -134,6 +134,7 @@ class ClusterMember(Hub):
             waypoints=np.asarray(rec.waypoints, dtype=float), revision=int(rec.revision),
             registered_at=float(rec.registered_at), reason=rec.reason if rec.source == "revision" else None,
             registration=int(rec.registration), declared=dict(rec.declared), overridden=list(rec.overridden),
+            px4_limits={str(k): float(v) for k, v in (rec.px4_limits or {}).items()},
         )
         d.hub_waypoints = self._to_hub(d, d.waypoints)
         d.history = [RevisionRecord(int(r), float(t)) for r, t in rec.history]

@@ -5,12 +5,15 @@ authority grants it::
 
     uav0: 0b1f...                                   # plain: priority as declared, capped
     uav1: {token: 9c2e..., priority: 1, max_speed: 8.0}
+    uav2: {token: 4d7a..., px4: {MPC_Z_VEL_MAX_DN: 1.0}}   # its airframe's PX4 limits, where not PX4's defaults
 
 A drone never chooses its own rank: with the mapping form the hub uses the authority's
 ``priority`` whatever the drone declares, and caps the declared ``max_speed`` at the authority's
 (a plan that needs more is rejected); with the plain form (or a mapping without ``priority``) the
 declared priority is capped at ``HubConfig.max_declared_priority`` (default 0). What the hub
-overrode is said in the ``accepted`` message and shown by ``GET /plans/{id}``.
+overrode is said in the ``accepted`` message and shown by ``GET /plans/{id}``. ``px4`` gives
+the drone's own PX4 limits by parameter name (``utm4d.kinematics.PX4_LIMIT_PARAMETERS``): the hub's
+revisions for it stay within them (over ``HubConfig.px4_limits``, the hub-wide ones).
 """
 
 from __future__ import annotations
@@ -28,11 +31,12 @@ from typing import Any, Mapping
 
 import yaml
 
+from ..kinematics import PX4_LIMIT_PARAMETERS, DynamicLimits
 from ..plans import ID_PATTERN
 
 log = logging.getLogger("utm4d.hub")
 
-AUTHORITY_KEYS = ("token", "priority", "max_speed")
+AUTHORITY_KEYS = ("token", "priority", "max_speed", "px4")
 PRIORITY_RANGE = (-(2**31), 2**31 - 1)
 
 
@@ -43,10 +47,11 @@ class Authority:
     token: str
     priority: int | None = None
     max_speed: float | None = None
+    px4: Mapping[str, float] | None = None  # the drone's PX4 limits by parameter name (m/s, m/s^2, m/s^3)
 
     @property
     def plain(self) -> bool:
-        return self.priority is None and self.max_speed is None
+        return self.priority is None and self.max_speed is None and not self.px4
 
 
 @dataclass(frozen=True)
@@ -56,6 +61,7 @@ class Grant:
     priority: int
     max_speed: float  # m/s
     overridden: list[dict[str, Any]] = field(default_factory=list)  # [{field, declared, applied, why}]
+    px4: dict[str, float] = field(default_factory=dict)  # the authority's PX4 limits for this drone
 
 
 def grant(
@@ -84,7 +90,7 @@ def grant(
         max_speed = float(authority.max_speed)
         over.append({"field": "max_speed", "declared": float(declared_max_speed), "applied": max_speed,
                      "why": "capped by the authority (tokens file)"})
-    return Grant(priority, max_speed, over)
+    return Grant(priority, max_speed, over, dict(authority.px4 or {}))
 
 
 TOKENS_HEADER = """\
@@ -106,10 +112,10 @@ def _entry(path: Path, drone_id: Any, value: Any) -> Authority:
     if isinstance(value, str):
         value = {"token": value}
     elif not isinstance(value, dict):
-        raise ValueError(f"{where}: expected a token or a mapping {{token, priority, max_speed}}")
+        raise ValueError(f"{where}: expected a token or a mapping {{token, priority, max_speed, px4}}")
     unknown = sorted(str(k) for k in value if k not in AUTHORITY_KEYS)
     if unknown:
-        raise ValueError(f"{where}: unknown key {unknown[0]!r} (expected token, priority, max_speed)")
+        raise ValueError(f"{where}: unknown key {unknown[0]!r} (expected token, priority, max_speed, px4)")
     token = value.get("token")
     if not isinstance(token, str) or len(token) < 8:
         raise ValueError(f"{where}: token: must be a string of at least 8 characters")
@@ -123,7 +129,17 @@ def _entry(path: Path, drone_id: Any, value: Any) -> Authority:
                 math.isfinite(max_speed) and 0 < max_speed <= 300):
             raise ValueError(f"{where}: max_speed: must be a number of m/s in (0, 300], got {max_speed!r}")
         max_speed = float(max_speed)
-    return Authority(token, priority, max_speed)
+    px4 = value.get("px4")
+    if px4 is not None:
+        if not isinstance(px4, dict) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in px4.values()):
+            raise ValueError(f"{where}: px4: expected a mapping of PX4 parameter names to numbers "
+                             f"({', '.join(PX4_LIMIT_PARAMETERS)})")
+        px4 = {str(k): float(v) for k, v in px4.items()}
+        try:
+            DynamicLimits.from_px4_params(1.0, px4)
+        except ValueError as e:
+            raise ValueError(f"{where}: px4: {e}") from None
+    return Authority(token, priority, max_speed, px4 or None)
 
 
 def read_tokens(path: Path) -> dict[str, Authority]:
@@ -153,7 +169,8 @@ def _write_tokens(path: Path, entries: Mapping[str, Authority]) -> None:
             doc[k] = a.token
         else:
             doc[k] = {"token": a.token, **({"priority": a.priority} if a.priority is not None else {}),
-                      **({"max_speed": a.max_speed} if a.max_speed is not None else {})}
+                      **({"max_speed": a.max_speed} if a.max_speed is not None else {}),
+                      **({"px4": dict(a.px4)} if a.px4 else {})}
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
         with os.fdopen(fd, "w") as f:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Mapping
 
 from ..deconfliction import DEFAULT_CLEARANCE, DEFAULT_MIN_ALTITUDE
 from ..kinematics import MIN_SEGMENT, DynamicLimits
@@ -75,13 +76,16 @@ class HubConfig:
     zone_buffer: float | None = None
     # -- dynamic feasibility of revisions (issue 25): PX4 parameters by name that differ from PX4's
     # defaults (utm4d.kinematics.PX4_LIMIT_PARAMETERS: MPC_ACC_HOR, MPC_ACC_UP_MAX, MPC_ACC_DOWN_MAX,
-    # MPC_JERK_AUTO, MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN); for the whole hub (Python API, no CLI option yet)
+    # MPC_JERK_AUTO, MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN) for the whole hub (Python API, no CLI option);
+    # a drone's own, from the tokens file (`px4:`, hub.auth), go over these
     px4_limits: dict[str, float] = field(default_factory=dict)
 
-    def dynamic_limits(self, max_speed: float) -> DynamicLimits:
-        """What a revision may ask of a drone of this max_speed (m/s): PX4's limits (utm4d.kinematics);
-        no segment shorter than a second, or than tau where the plans are sampled faster."""
-        return replace(DynamicLimits.from_px4_params(max_speed, self.px4_limits), min_segment=min(MIN_SEGMENT, self.tau))
+    def dynamic_limits(self, max_speed: float, px4: Mapping[str, float] | None = None) -> DynamicLimits:
+        """What a revision may ask of a drone of this max_speed (m/s): PX4's limits (utm4d.kinematics),
+        the hub's ``px4_limits`` and then the drone's own ``px4`` (the authority's tokens file) over
+        PX4's defaults; no segment shorter than a second, or than tau where the plans are sampled faster."""
+        params = {**self.px4_limits, **dict(px4 or {})}
+        return replace(DynamicLimits.from_px4_params(max_speed, params), min_segment=min(MIN_SEGMENT, self.tau))
 
     @property
     def cycle_budget_s(self) -> float:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
+from typing import Mapping
 
 import numpy as np
 
@@ -281,6 +282,7 @@ class DroneSnapshot:
     # -- sharing the airspace with other monitors (utm4d.cluster); the defaults are the single hub
     owned: bool = True  # this cycle may revise it (False: another monitor's drone, seen in the halo)
     rank: int | None = None  # the priority the resolver ranks it at; None: priority (unheard: above all)
+    px4_limits: Mapping[str, float] | None = None  # its own PX4 limits (the authority's), over the hub's
 
     def effective_rank(self) -> int:
         if self.rank is not None:
@@ -473,7 +475,7 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
             # The plan itself plus the resolution's displacements (not the position-anchored
             # estimate), so the revised span joins the rest of the plan without a jump.
             splices[k] = (d.waypoints, est[k][:, 3] - d.schedule_offset, res.points[sl, :3] - est[k][:, :3],
-                          moved[sl], cfg.tau, res.points[sl, 3] - est[k][:, 3], d.max_speed)
+                          moved[sl], cfg.tau, res.points[sl, 3] - est[k][:, 3], d.max_speed, d.px4_limits)
             result.revised[k], why = _feasible_splice(splices[k], cfg, smooth=True)
             if why:  # sent all the same: a revision that separates beats none (reported)
                 result.over_limits.append((k, why))
@@ -533,8 +535,8 @@ def _feasible_splice(args: tuple, cfg: HubConfig, smooth: bool) -> tuple[np.ndar
     """:func:`splice_revision` of one drone's resolution within its dynamic limits, and None; when
     that cannot be, the best it can be (within max_speed, no sliver: ``smooth`` False; else the
     splice as the resolver made it) and why."""
-    plan, times, disp, moved, rejoin, delay, max_speed = args
-    kw = dict(delay=delay, max_speed=max_speed, limits=cfg.dynamic_limits(max_speed))
+    plan, times, disp, moved, rejoin, delay, max_speed, px4 = args
+    kw = dict(delay=delay, max_speed=max_speed, limits=cfg.dynamic_limits(max_speed, px4))
     why = None
     for level in ((True, False) if smooth else (False,)):
         try:

@@ -163,6 +163,7 @@ class Hub:
                 registered_at=float(p["recorded"]), reason=p["reason"] if p["source"] == "revision" else None,
                 lost=True, restored=True, left_at=now, declared=reg.get("declared") or {},
                 overridden=reg.get("overridden") or [],
+                px4_limits=dict((self.tokens.authority(drone_id) or Authority("")).px4 or {}),  # as the authority says now
             )
             d.hub_waypoints = self._to_hub(d, d.waypoints)
             d.history = [
@@ -348,6 +349,7 @@ class Hub:
             registration=self.registrations,
             declared={"priority": int(plan.priority), "max_speed": float(plan.max_speed)},
             overridden=list(granted.overridden),
+            px4_limits=dict(granted.px4),
         )
         d.hub_waypoints = self._to_hub(d, d.waypoints)
         if old is not None and (old.lost or old.restored):
@@ -541,7 +543,8 @@ class Hub:
                 waypoints[:, :3] += d.deviation
             movable = d.conn is not None and not d.lost and d.conforming
             owned, rank = self._ownership(d, movable)
-            snaps.append(DroneSnapshot(d.id, d.priority, d.max_speed, waypoints, offset, anchor, movable, owned, rank))
+            snaps.append(DroneSnapshot(d.id, d.priority, d.max_speed, waypoints, offset, anchor, movable, owned, rank,
+                                       px4_limits=d.px4_limits))
         return snaps
 
     def _ownership(self, d: Drone, movable: bool) -> tuple[bool, int | None]:
@@ -796,6 +799,7 @@ class Hub:
             "max_speed": d.max_speed,
             "declared": d.declared or None,
             "authority": {"priority": auth.priority, "max_speed": auth.max_speed} if auth is not None else None,
+            "px4_limits": dict(d.px4_limits),  # the drone's own PX4 limits its revisions keep (hub.auth)
             "overridden": d.overridden,
             "origin": d.origin.model_dump() if d.origin else None,
             "epoch": d.epoch,

@@ -58,6 +58,7 @@ class Drone:
     declared: dict[str, Any] = field(default_factory=dict)  # priority / max_speed the drone declared
     overridden: list[dict[str, Any]] = field(default_factory=list)  # what the authority changed
     left_at: float | None = None  # UNIX s its link closed (None while connected)
+    px4_limits: dict[str, float] = field(default_factory=dict)  # the authority's PX4 limits for it (hub.auth)
 
     def plan_end(self) -> float:
         """UNIX s its plan ends, shifted by the last reported lateness."""
