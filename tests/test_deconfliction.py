@@ -523,3 +523,20 @@ def test_altitude_band_property(traffic, direction, lo, hi):
 def test_altitude_limits_validated():
     with pytest.raises(ValueError, match="lowest < highest"):
         dc.resolve_geometric(crossing_pair(), DELTA, TAU, altitude_limits=(50.0, 40.0))
+
+
+def test_the_vectorised_taper_gives_what_the_distance_by_distance_one_gives():
+    """The taper over (displaced row, neighbour) pairs (2026-12-25) against the loop it replaced,
+    on random plans, widths and displacements, ties included (rounded displacements)."""
+    from utm4d.deconfliction.feasibility import _taper_by_distance, taper
+
+    rng = np.random.default_rng(7)
+    for trial in range(600):
+        lens = rng.integers(1, 30, rng.integers(1, 5))
+        plan = np.repeat(np.arange(lens.size), lens)
+        disp = np.zeros((plan.size, 3))
+        idx = rng.choice(plan.size, size=int(rng.integers(0, plan.size // 3 + 2)) % (plan.size + 1), replace=False)
+        vals = rng.normal(size=(idx.size, 3))
+        disp[idx] = np.round(vals) if trial % 3 == 0 else vals
+        width = rng.integers(0, 12, lens.size)[plan]
+        np.testing.assert_array_equal(taper(disp, plan, width), _taper_by_distance(disp, plan, width))

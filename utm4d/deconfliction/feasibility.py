@@ -13,14 +13,52 @@ from ..plans import SPEED_TOLERANCE, Traffic
 from .common import plan_rows, unique_sorted
 
 
+TAPER_CANDIDATES = 4_000_000  # (source, neighbour) pairs held at once by the vectorised taper
+
+
 def taper(disp: np.ndarray, plan: np.ndarray, width: np.ndarray) -> np.ndarray:
     """Spread displacements to neighbouring rows of the same plan with a linear taper.
 
     ``disp`` (M, 3) on whole plans' rows (contiguous per plan), ``plan`` (M,) plan of each row,
     ``width`` (M,) taper half-width (waypoints) of the row's plan. A row without its own
     displacement takes the largest neighbour displacement scaled by 1 - s / (width + 1) at index
-    distance s; rows with their own displacement keep it (it is what separates them).
+    distance s (on a tie the nearer, then the one before it); rows with their own displacement
+    keep it (it is what separates them). Vectorised over (displaced row, neighbour) pairs, so the
+    work grows with the displaced rows times their widths, not with all rows times the widest.
     """
+    out = disp.copy()
+    own = np.linalg.norm(disp, axis=1) > 0
+    src = np.flatnonzero(own & (width > 0))
+    if src.size == 0:
+        return out
+    w_src = width[src]
+    cnt = 2 * w_src
+    if int(cnt.sum()) > TAPER_CANDIDATES:
+        return _taper_by_distance(disp, plan, width)
+    rep = np.repeat(src, cnt)
+    k = np.arange(rep.shape[0]) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    dist = k // 2 + 1
+    side = k % 2  # 0: the target is after its source (the source is the one before it)
+    target = np.where(side == 0, rep + dist, rep - dist)
+    m = disp.shape[0]
+    ok = (target >= 0) & (target < m)
+    target, rep, dist, side = target[ok], rep[ok], dist[ok], side[ok]
+    ok = (plan[target] == plan[rep]) & ~own[target]
+    target, rep, dist, side = target[ok], rep[ok], dist[ok], side[ok]
+    if target.size == 0:
+        return out
+    w = 1.0 - dist / (width[rep] + 1.0)
+    c = disp[rep] * w[:, None]
+    cn = np.linalg.norm(c, axis=1)
+    order = np.lexsort((side, dist, -cn, target))
+    first = order[np.r_[True, target[order][1:] != target[order][:-1]]]
+    out[target[first]] = c[first]
+    return out
+
+
+def _taper_by_distance(disp: np.ndarray, plan: np.ndarray, width: np.ndarray) -> np.ndarray:
+    """:func:`taper` one index distance at a time over all rows (the same result; for the few
+    calls whose (source, neighbour) pairs would not fit in :data:`TAPER_CANDIDATES`)."""
     out = disp.copy()
     best = np.linalg.norm(disp, axis=1)
     own = best > 0
