@@ -230,3 +230,49 @@ def test_what_is_left_in_a_zone_is_always_reported(seed):
     reported = {(u.plan, u.zone) for u in res.unresolved if u.zone}
     assert left_pairs == reported
     assert speeds_ok(rv)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_route_geometry_matches_shapely(seed):
+    """The numpy hull walk the detours use gives shapely's convex hull of the obstacle and a
+    point outside it, its inside test shapely's, and its chord depth is > 0 exactly where a
+    chord of a way round cuts the obstacle."""
+    import shapely
+
+    from utm4d.deconfliction import zones as zr
+
+    rng = np.random.default_rng(seed)
+    cx, cy = rng.uniform(-100, 100, 2)
+    poly = shapely.convex_hull(shapely.multipoints(rng.normal((cx, cy), rng.uniform(5, 80), (12, 2))))
+    if rng.random() < 0.5:
+        poly = shapely.buffer(poly, rng.uniform(1, 30), quad_segs=4)
+    ring = zr._ccw_ring(poly)
+    pts = rng.uniform(-300, 300, (40, 2))
+    inside = shapely.intersects_xy(poly, pts[:, 0], pts[:, 1])
+    near = np.abs(shapely.distance(shapely.get_exterior_ring(poly), shapely.points(pts))) < 1e-6
+    assert np.array_equal(zr._inside(ring, pts)[~near], inside[~near])
+    for p in pts[~inside & ~near][:10]:
+        got = zr._with_point(ring, p)
+        want = shapely.convex_hull(shapely.multipoints(np.vstack([ring[:-1], p])))
+        assert got is not None and np.array_equal(got[0], p) and np.array_equal(got[-1], p)
+        assert shapely.equals(shapely.polygons(got), want), (got, want)
+    assert zr._with_point(ring, ring[:-1].mean(axis=0)) is None  # inside: not on the hull
+    # a way round from one side to the other, its waypoints on the hull of the obstacle (the
+    # chords cut it) or of the obstacle grown by 60 m (they do not): the depth says which
+    a, b = np.array([cx - 400.0, cy]), np.array([cx + 400.0, cy])
+    window = np.column_stack([np.linspace(a, b, 9), np.zeros(9), np.arange(9.0)])
+    seen = set()
+    for side in (0, 1):
+        for grown in (0.0, 60.0):
+            xy = zr._along_hull(zr._ccw_ring(shapely.buffer(poly, grown)) if grown else ring, window, side)
+            if xy is None:
+                continue
+            path = np.vstack([a, xy, b])
+            cuts = bool(shapely.intersects(shapely.buffer(poly, -1e-6), shapely.linestrings(path)))
+            depth = zr._chord_depth(ring, path, side)
+            assert (depth > 1e-6) == cuts, (side, grown, depth)
+            seen.add(cuts)
+            mid = xy[len(xy) // 2, 1]  # the way round goes by the side asked
+            assert (mid > poly.centroid.y) == (side == 0), (side, mid, poly.centroid.y)
+    assert seen == {False, True}

@@ -46,7 +46,7 @@ ROUNDS_PER_OPTION = 3  # rounds a pass keeps its detour before the next one is t
 MAX_WIDEN = 32  # waypoints a detour may start earlier / end later than its pass, for max_speed
 ROUTE_GROWTH_STEPS = 9  # a route whose chords cut the zone's corner goes round 1, 2, 4 ... 128 m wider
 TIME_ROUNDS = 2  # rounds of delay attempts before a pass is reported
-RETRIES = 2  # fresh starts for passes given up, once every other pass is settled (neighbours moved)
+RETRIES = 2  # fresh starts for passes given up whose plan has moved since, once every other pass is settled
 EPS = 1e-3  # m beyond the target outline
 
 
@@ -59,6 +59,7 @@ class _Book:
     tried: set[int] = field(default_factory=set)
     time_tries: int = 0
     given_up: bool = False
+    version: int = -1  # of its plan when given up (a fresh start only if the plan moved since)
 
 
 class ZoneStage:
@@ -100,6 +101,7 @@ class ZoneStage:
         self.z_limits = band
         self.may_start_later, self.delays, self.stages = may_start_later, delays, stages
         self.infeasible = np.zeros(points.shape[0], dtype=bool)
+        self.version = np.zeros(traffic.n_plans, dtype=np.int64)  # bumped whenever a plan moves
         for k in ("zone_horizontal", "zone_vertical", "zone_delay"):
             stages.setdefault(k, 0)
         self._dirty = np.empty(0, dtype=np.int64)
@@ -112,7 +114,16 @@ class ZoneStage:
         if len(self.pieces) == 0:
             return False
         keys = set(zip(self.pieces.plan.tolist(), self.pieces.volume.tolist()))
-        return self.retries < RETRIES or any(not self.book.get(k, _Book()).given_up for k in keys)
+        books = [self.book.get(k, _Book()) for k in keys]
+        return any(not b.given_up for b in books) or (self.retries < RETRIES and bool(self._moved_since(keys)))
+
+    def _moved_since(self, keys: Any) -> list[tuple[int, int]]:
+        """The passes of ``keys`` given up whose plan has moved since."""
+        return [k for k in keys if (b := self.book.get(k)) is not None and b.given_up
+                and self.version[k[0]] != b.version]
+
+    def _give_up(self, b: _Book, p: int) -> None:
+        b.given_up, b.version = True, int(self.version[p])
 
     def round(self, points: np.ndarray, changed: np.ndarray, monitor: Any, touched: np.ndarray,
               delay: np.ndarray) -> np.ndarray:
@@ -121,6 +132,7 @@ class ZoneStage:
         ``delay`` (P,) s per plan (updated)."""
         owner = self.traffic.owner
         dirty = unique_sorted(np.concatenate([owner[np.asarray(changed, dtype=np.int64)], self._dirty]))
+        self.version[dirty] += 1
         if dirty.size:
             keep = ~np.isin(self.pieces.plan, dirty)
             self.pieces = ZonePieces.concat([self.pieces.take(np.flatnonzero(keep)), self._detect(points, dirty)])
@@ -130,12 +142,12 @@ class ZoneStage:
         plan, vol, first, last, t_in, t_out = _passes(self.pieces)
         keys = list(zip(plan.tolist(), vol.tolist()))
         if self.retries < RETRIES and all(self.book.get(k, _Book()).given_up for k in keys):
-            # everything else is settled: the passes given up start afresh (their neighbours may
-            # have moved away since)
+            # everything else is settled: the passes given up whose plan has moved since (the
+            # pair stages, another pass) start afresh; the others would only fail the same way
             self.retries += 1
-            for k in keys:
+            for k in self._moved_since(keys):
                 self.book[k] = _Book()
-            self.infeasible[:] = False
+                self.infeasible[self.traffic.offsets[k[0]]: self.traffic.offsets[k[0] + 1]] = False
         blocked = self.fixed | self.infeasible
         geo, timing = [], []
         for g, key in enumerate(keys):
@@ -207,13 +219,20 @@ class ZoneStage:
                  first: np.ndarray, last: np.ndarray, blocked: np.ndarray) -> np.ndarray:
         """For each pass of ``geo``: its detour (kept, or the least deviating one not yet tried), applied."""
         req = _requirements(points, geo, vol, first, last, blocked, self.target, self.band)
+        bound = self._route_bounds(points, geo, vol, first, last, req)
         rows_all, vecs_all, routed = [], [], []
         for g in geo.tolist():
             b = self.book[(int(plan[g]), int(vol[g]))]
-            routes = {o: self._route(points, int(plan[g]), int(vol[g]), int(first[g]), int(last[g]) + 1, o, self.fixed)
-                      for o in (0, 1) if o not in b.tried and b.option in (-1, o)}
-            dev = {o: (routes[o][2] if routes.get(o) else np.inf) if o < 2 else req.deviation[o][g]
-                   for o in range(len(OPTIONS)) if o not in b.tried and b.option in (-1, o)}
+            dev = {o: req.deviation[o][g] for o in (2, 3) if o not in b.tried and b.option in (-1, o)}
+            routes = {}
+            # a route round the outline is costly to find: only where it may deviate less than the
+            # best found so far (its bound is below), the more promising side first
+            for o in sorted((o for o in (0, 1) if o not in b.tried and b.option in (-1, o)), key=lambda o: bound[g, o]):
+                if b.option < 0 and bound[g, o] >= min(dev.values(), default=np.inf):
+                    continue
+                routes[o] = self._route(points, int(plan[g]), int(vol[g]), int(first[g]), int(last[g]) + 1, o,
+                                        self.fixed)
+                dev[o] = routes[o][2] if routes[o] else np.inf
             if b.option < 0:
                 ok = {o: d for o, d in dev.items() if np.isfinite(d)}
                 if not ok:
@@ -251,6 +270,24 @@ class ZoneStage:
                 self.infeasible[block] = True
                 moved.append(m)
         return unique_sorted(np.concatenate(moved)) if moved else np.empty(0, dtype=np.int64)
+
+    def _route_bounds(self, points: np.ndarray, geo: np.ndarray, vol: np.ndarray, first: np.ndarray,
+                      last: np.ndarray, req: _Requirements) -> np.ndarray:
+        """(G, 2) m, per pass and side, what a route round the outline deviates at least (nearly
+        always): the deepest waypoint inside the grown zone must reach its outline, and each
+        segment must clear the outline beside it."""
+        counts = last[geo] - first[geo] + 2
+        g_of = np.repeat(geo, counts)
+        rows = np.repeat(first[geo] - (np.cumsum(counts) - counts), counts) + np.arange(int(counts.sum()))
+        polys = self.target.polys[vol[g_of]]
+        xy = points[rows, :2]
+        inside = shapely.intersects_xy(polys, xy[:, 0], xy[:, 1])
+        depth = np.zeros(rows.shape[0])
+        if inside.any():
+            depth[inside] = shapely.distance(shapely.get_exterior_ring(polys[inside]), shapely.points(xy[inside]))
+        deepest = np.zeros(first.shape[0])
+        np.maximum.at(deepest, g_of, depth)
+        return np.maximum(np.column_stack([req.deviation[0], req.deviation[1]]), deepest[:, None])
 
     def _obstacle(self, v: int, z_lo: float, z_hi: float) -> Any:
         """The convex hull of grown volume ``v`` and of every grown volume it touches within the
@@ -297,28 +334,25 @@ class ZoneStage:
     def _route_round(self, points: np.ndarray, base: Any, p: int, i0: int, i1: int, side: int, blocked: np.ndarray,
                      lo_row: int, hi_row: int, limit: float) -> tuple[np.ndarray, np.ndarray, float] | None:
         """:meth:`_route` round the convex obstacle ``base``."""
-
-        def inside(shape: Any, r: int) -> bool:
-            return bool(shapely.intersects_xy(shape, points[r, 0], points[r, 1]))
-
         shapely.prepare(base)
-
+        base_ring = _ccw_ring(base)
         extra = 0.0
+        a, b = i0, i1
         for _ in range(ROUTE_GROWTH_STEPS):
-            obstacle = base if extra == 0 else shapely.buffer(base, extra, quad_segs=4)
-            a, b = i0, i1
-            while inside(obstacle, a) and a > lo_row and not blocked[a]:
+            ring = _ccw_ring(base if extra == 0 else shapely.buffer(base, extra, quad_segs=4))
+            ins = _inside(ring, points[lo_row: hi_row + 1, :2])
+            # (the window that fitted round a smaller obstacle is the least round a grown one)
+            while ins[a - lo_row] and a > lo_row and not blocked[a]:
                 a -= 1
-            while inside(obstacle, b) and b < hi_row and not blocked[b]:
+            while ins[b - lo_row] and b < hi_row and not blocked[b]:
                 b += 1
-            if inside(obstacle, a) or inside(obstacle, b) or blocked[a + 1: b].any():
+            if ins[a - lo_row] or ins[b - lo_row] or blocked[a + 1: b].any():
                 return None
             step = 1
             for _ in range(MAX_WIDEN + 1):
-                got = self._along_hull(points, obstacle, a, b, side)
-                if got is None:
+                xy = _along_hull(ring, points[a: b + 1], side)
+                if xy is None:
                     return None
-                rows, xy = got
                 dt = np.diff(points[a: b + 1, 3])
                 new = points[a: b + 1, :3].copy()
                 new[1:-1, :2] = xy
@@ -338,42 +372,17 @@ class ZoneStage:
                 step *= 2
             else:
                 return None
-            # waypoints are points of the path, but the chords between them cut its corners:
-            # accept the route only if no chord enters the grown zone, else go round wider
-            line = shapely.linestrings(new[:, :2])
+            rows = np.arange(a + 1, b, dtype=np.int64)
             if rows.size == 0:
                 return None  # no waypoint between the two ends: nothing to move
-            if not shapely.intersects(base, line):  # (prepared; a touch counts: go round wider)
+            # waypoints are points of the path, but the chords between them cut its corners:
+            # accept the route only if no chord enters the grown zone, else go round wider
+            if not shapely.intersects(base, shapely.linestrings(new[:, :2])):  # (prepared; a touch counts)
                 dev = float(np.linalg.norm(xy - points[rows, :2], axis=1).max(initial=0.0))
                 return rows, new[1:-1], dev
-            extra = max(1.0, 2 * extra)
+            # wider by how deep the chords cut (at least doubling, so it ends)
+            extra = max(1.0, 2 * extra, extra + 1.25 * _chord_depth(base_ring, new[:, :2], side) + 0.5)
         return None
-
-    @staticmethod
-    def _along_hull(points: np.ndarray, obstacle: Any, a: int, b: int, side: int
-                    ) -> tuple[np.ndarray, np.ndarray] | None:
-        """Waypoints a+1 .. b-1 placed on the hull of ``obstacle`` and waypoints a, b (on the side
-        given), at path lengths proportional to their times."""
-        A, B = points[a, :2], points[b, :2]
-        outline = shapely.get_coordinates(shapely.get_exterior_ring(obstacle))  # convex: its hull
-        hull = shapely.convex_hull(shapely.multipoints(np.vstack([outline, A, B])))
-        ring = shapely.get_coordinates(shapely.get_exterior_ring(hull))[:-1]
-        if not shapely.is_ccw(shapely.get_exterior_ring(hull)):
-            ring = ring[::-1]
-        ia = np.flatnonzero(np.all(ring == A, axis=1))
-        ib = np.flatnonzero(np.all(ring == B, axis=1))
-        if ia.size == 0 or ib.size == 0:
-            return None  # an end on a hull edge (collinear): no route from here
-        m = ring.shape[0]
-        step = -1 if side == 0 else 1  # left of the way: clockwise round the obstacle
-        n = (step * (int(ib[0]) - int(ia[0]))) % m + 1
-        path = ring[(int(ia[0]) + step * np.arange(n)) % m]
-        seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
-        s = np.r_[0.0, np.cumsum(seg)]
-        t = points[a: b + 1, 3]
-        at = s[-1] * (t[1:-1] - t[0]) / (t[-1] - t[0])
-        xy = np.column_stack([np.interp(at, s, path[:, 0]), np.interp(at, s, path[:, 1])])
-        return np.arange(a + 1, b, dtype=np.int64), xy
 
     def _delays(self, points: np.ndarray, timing: list[int], plan: np.ndarray, vol: np.ndarray,
                 first: np.ndarray, t_in: np.ndarray, monitor: Any, touched: np.ndarray,
@@ -387,7 +396,7 @@ class ZoneStage:
             b = self.book[(p, v)]
             zone = int(self.trigger.vol_zone[v])
             if self.trigger.always[zone] or b.time_tries >= TIME_ROUNDS or not self.allow_delay:
-                b.given_up = True  # no delay lets a zone that always applies go
+                self._give_up(b, p)  # no delay lets a zone that always applies go
                 continue
             if touched[p]:
                 continue  # delayed by another stage this round: next round
@@ -399,7 +408,7 @@ class ZoneStage:
             if self.may_start_later[p] and not self.frozen[a]:
                 shifts.append(0)  # or a later start
             if not shifts:
-                b.given_up = True
+                self._give_up(b, p)
                 continue
             opt_first = np.repeat(np.asarray(shifts, dtype=np.int64), self.delays.size)
             opt_delay = np.tile(self.delays, len(shifts))
@@ -434,6 +443,70 @@ class ZoneStage:
         return np.concatenate(changed) if changed else np.empty(0, dtype=np.int64)
 
 
+def _ccw_ring(poly: Any) -> np.ndarray:
+    """(m + 1, 2) vertices of the convex polygon ``poly``, counter-clockwise, the first repeated last."""
+    ring = shapely.get_coordinates(shapely.get_exterior_ring(poly))
+    x, y = ring[:, 0], ring[:, 1]
+    return ring if float(np.dot(x[:-1], y[1:]) - np.dot(x[1:], y[:-1])) > 0 else ring[::-1].copy()
+
+
+def _inside(ring: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(n,) are the points ``xy`` (n, 2) inside the convex ccw closed ``ring`` or on its outline?"""
+    v, e = ring[:-1], np.diff(ring, axis=0)
+    cross = e[None, :, 0] * (xy[:, None, 1] - v[None, :, 1]) - e[None, :, 1] * (xy[:, None, 0] - v[None, :, 0])
+    return (cross >= 0).all(axis=1)
+
+
+def _with_point(ring: np.ndarray, pt: np.ndarray) -> np.ndarray | None:
+    """The convex hull of the convex ccw closed ``ring`` and ``pt`` (ccw, closed, ``pt`` first);
+    None when ``pt`` is inside or on the outline."""
+    v, e = ring[:-1], np.diff(ring, axis=0)
+    seen = np.flatnonzero(e[:, 0] * (pt[1] - v[:, 1]) - e[:, 1] * (pt[0] - v[:, 0]) < 0)  # edges facing it
+    if seen.size == 0:
+        return None
+    m, k = v.shape[0], seen.size
+    gaps = np.flatnonzero(np.diff(seen) > 1)
+    if gaps.size > 1:
+        return None  # (numerically broken: the edges facing a point are one run)
+    first = int(seen[gaps[0] + 1]) if gaps.size else int(seen[0])  # the run wraps round the closing vertex
+    keep = (first + k + np.arange(m - k + 1)) % m  # the vertices not hidden behind it
+    return np.vstack([pt[None, :], v[keep], pt[None, :]])
+
+
+def _chord_depth(ring: np.ndarray, path: np.ndarray, side: int) -> float:
+    """m, how far the convex ccw closed ``ring`` reaches beyond the chords of ``path`` ((n, 2), a
+    way round it on ``side`` 0: clockwise, 1: counter-clockwise), 0 where no chord cuts it."""
+    a, d = path[:-1], np.diff(path, axis=0)
+    length = np.linalg.norm(d, axis=1)
+    u = d / np.maximum(length, 1e-12)[:, None]
+    out = np.column_stack([u[:, 1], -u[:, 0]]) * (1.0 if side == 1 else -1.0)  # away from the obstacle
+    rel = ring[None, :-1, :] - a[:, None, :]
+    along = np.einsum("kmj,kj->km", rel, u)
+    beyond = np.einsum("kmj,kj->km", rel, out)
+    within = (along > 0) & (along < length[:, None])
+    return float(np.where(within, beyond, 0.0).max(initial=0.0))
+
+
+def _along_hull(ring: np.ndarray, window: np.ndarray, side: int) -> np.ndarray | None:
+    """Waypoints 1 .. n-2 of ``window`` ((n, 4) x, y, z, t) placed on the convex hull of the
+    obstacle (convex ccw ``ring``) and the window's two ends, along it from the first end to the
+    last on the side given (0: left of the way, i.e. clockwise round the obstacle), at path lengths
+    proportional to their times. None when an end is not on that hull (no route from there)."""
+    A, B = window[0, :2], window[-1, :2]
+    with_b = _with_point(ring, B)
+    hull = None if with_b is None else _with_point(with_b, A)
+    if hull is None or not np.all(hull[1:] == B, axis=1).any():
+        return None  # an end is not on the hull (hidden behind the other)
+    hull = hull[:-1]  # A first, B somewhere after it, counter-clockwise
+    ib = int(np.flatnonzero(np.all(hull == B, axis=1))[0])
+    # left of the way: clockwise round the obstacle, from A back through the end of the ring to B
+    path = np.vstack([hull[:1], hull[:ib - 1:-1]]) if side == 0 else hull[:ib + 1]
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
+    t = window[:, 3]
+    at = s[-1] * (t[1:-1] - t[0]) / (t[-1] - t[0])
+    return np.column_stack([np.interp(at, s, path[:, 0]), np.interp(at, s, path[:, 1])])
+
+
 def _passes(pc: ZonePieces) -> tuple[np.ndarray, ...]:
     """Group pieces into passes (consecutive segments of one plan in one volume): per pass the
     plan, volume, first and last segment rows, earliest entry and latest exit (plan time, s)."""
@@ -441,7 +514,6 @@ def _passes(pc: ZonePieces) -> tuple[np.ndarray, ...]:
     pc = pc.take(o)
     new = np.r_[True, (pc.plan[1:] != pc.plan[:-1]) | (pc.volume[1:] != pc.volume[:-1]) | (pc.row[1:] > pc.row[:-1] + 1)]
     s = np.flatnonzero(new)
-    e = np.r_[s[1:], len(pc)] - 1
     t_in = np.minimum.reduceat(pc.t_enter, s)
     t_out = np.maximum.reduceat(pc.t_exit, s)
     return pc.plan[s], pc.volume[s], pc.row[s], np.maximum.reduceat(pc.row, s), t_in, t_out
