@@ -108,6 +108,32 @@ def test_loss_monitor_probe_sees_what_a_detection_would():
         mon.probe(probe, threshold=61.0)
 
 
+@SETTINGS
+@given(scenarios(3, 8, box=200.0), st.integers(0, 2**31 - 1))
+def test_probe_of_delayed_copies_from_one_neighbour_query(traffic, seed):
+    """The time stage's shortcut: the neighbours of a few rows found once, up to the largest delay
+    later, then every delayed or stretched copy of them checked against those only, gives
+    exactly the pieces a full probe of each copy gives."""
+    from utm4d.deconfliction.continuous import _probe_segments
+
+    rng = np.random.default_rng(seed)
+    mon = LossMonitor(traffic.points, traffic.owner, traffic.offsets, DELTA, TAU, reach=DELTA + 5)
+    n_opt = 6
+    mover = rng.integers(traffic.n_plans, size=n_opt)
+    size = traffic.offsets[mover + 1] - traffic.offsets[mover]
+    first = (rng.random(n_opt) * size).astype(np.int64)  # from this local row on, later by delay
+    delay = rng.choice([0.5, 3.0, 12.5, 40.0, 60.0], size=n_opt)
+    probe, _ = _probe_segments(traffic.points, traffic.offsets, mover, first, delay)
+    rows = np.unique(probe.row)
+    near = mon.near_later(rows, float(delay.max()), threshold=DELTA + 2)
+    got = mon.probe_later(probe, np.searchsorted(rows, probe.row), near, threshold=DELTA + 2)
+    want = mon.probe(probe, threshold=DELTA + 2)
+    key = lambda p: sorted(zip(p.sa.tolist(), p.sb.tolist(), np.round(p.distance, 9).tolist()))  # noqa: E731
+    assert key(got) == key(want)
+    with pytest.raises(ValueError):
+        mon.near_later(rows, 1.0, threshold=DELTA + 6)  # beyond the reach its cells were sized for
+
+
 # ----------------------------------------------------------------------------------------------
 # The chain leaves nothing where a resolution exists
 

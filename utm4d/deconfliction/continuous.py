@@ -575,12 +575,14 @@ def _partner_hits(points: np.ndarray, owner: np.ndarray, offsets: np.ndarray, pr
 def _evaluate_delays(
     points: np.ndarray, owner: np.ndarray, offsets: np.ndarray, frozen: np.ndarray, start_later: np.ndarray,
     mover: np.ndarray, partner: np.ndarray, t_loss: np.ndarray, delays: np.ndarray, target: float,
-    trigger: float, monitor: LossMonitor,
+    trigger: float, monitor: LossMonitor, near: tuple[np.ndarray, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> tuple[np.ndarray, ...]:
     """Probe every delay option of each mover entry: (entry, mover, first shifted local row, delay,
     score, losses) per option; score 0 clean (partner separated to ``target``, no other loss below
     ``trigger``), 1 partner separated, 2 not separated. Only options that separate the partner
-    (checked first, cheaply) are probed against every other plan."""
+    (checked first, cheaply) are probed against every other plan. ``near``: (rows, their
+    :meth:`~utm4d.monitoring.incremental.LossMonitor.near_later` pairs over these delays or more),
+    to share one neighbour query between calls."""
     opt_of, o_mover, o_first, o_delay = _time_candidates(points, offsets, frozen, start_later, mover, t_loss, delays)
     n_opt = o_mover.shape[0]
     score = np.full(n_opt, 2, dtype=np.int64)
@@ -602,7 +604,13 @@ def _evaluate_delays(
     probed[lead] = True
     keep = np.flatnonzero(probed[seg_opt])
     if keep.size:
-        found = monitor.probe(probe.take(keep), threshold=trigger)
+        # the options are time-shifted copies of a few rows: their neighbours are found once per
+        # row, over the largest shift, and each option checks only those
+        if near is None:
+            rows = unique_sorted(probe.row[keep])
+            near = rows, monitor.near_later(rows, float(o_delay.max()), threshold=trigger)
+        base = np.searchsorted(near[0], probe.row[keep])
+        found = monitor.probe_later(probe.take(keep), base, near[1], threshold=trigger)
         n_losses = np.bincount(seg_opt[keep][found.sa], minlength=n_opt)
         score = np.where(hits_partner | ~probed, 2, np.where(n_losses == 0, 0, 1))
     return opt_of, o_mover, o_first, o_delay, score, n_losses
@@ -648,6 +656,14 @@ def _time_stage(
     deferred = np.ones(pairs.shape[0], dtype=bool)
     deferred[mv_pair[lead]] = False
     mv_pair, mv, other = mv_pair[lead], mv[lead], other[lead]
+    # the rows every option of every delay checks (they do not depend on the delay), and their
+    # neighbours up to the largest delay later: one query for all the batches below
+    c_opt, c_mover, c_first, c_delay = _time_candidates(points, offsets, frozen, start_later, mv, t_first[mv_pair],
+                                                        delays[:1])
+    c_probe, _ = _probe_segments(points, offsets, c_mover, c_first, c_delay,
+                                 until=t_first[mv_pair][c_opt] + PROBE_WINDOW)
+    near_rows = unique_sorted(c_probe.row)
+    near = near_rows, monitor.near_later(near_rows, float(delays.max(initial=0.0)), threshold=trigger)
     # delays in batches of increasing size: a pair with a clean option stops looking further
     cols: list[list[np.ndarray]] = [[], [], [], [], [], []]
     pending = np.ones(pairs.shape[0], dtype=bool)
@@ -656,7 +672,7 @@ def _time_stage(
         if not e.any() or (deadline is not None and cols[0] and time.perf_counter() > deadline):
             break
         got = _evaluate_delays(points, traffic.owner, offsets, frozen, start_later, mv[e], other[e],
-                               t_first[mv_pair[e]], batch, target, trigger, monitor)
+                               t_first[mv_pair[e]], batch, target, trigger, monitor, near)
         opt_of, o_mover, o_first, o_delay, score, n_losses = got
         pair_of = mv_pair[e][opt_of]
         for c, v in zip(cols, (pair_of, o_mover, o_first, o_delay, score, n_losses)):

@@ -292,8 +292,9 @@ def neighbour_pairs(
     return grid, n_cand, chunks
 
 
-def ranges_near(grid: Grid, query_keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per query key: the sorted-position ranges of ``grid`` in its 3^4 cell neighbourhood.
+def ranges_near(grid: Grid, query_keys: np.ndarray, later: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per query key: the sorted-position ranges of ``grid`` in its 3^4 cell neighbourhood, and
+    ``later`` time cells more after it (the neighbourhood of the same point up to that much later).
 
     Returns (query index, start, count) per non-empty range; positions index ``grid.order``.
     """
@@ -301,7 +302,7 @@ def ranges_near(grid: Grid, query_keys: np.ndarray) -> tuple[np.ndarray, np.ndar
     lo = (query_keys[:, None] + offs[None, :] - 1).ravel()
     q = np.repeat(np.arange(query_keys.shape[0]), offs.shape[0])
     start = grid.first_at(lo)
-    stop = grid.first_at(lo + 3)
+    stop = grid.first_at(lo + 3 + (0 if grid.binning.collapsed[3] else int(later)))
     count = stop - start
     k = np.flatnonzero(count)
     return q[k], start[k], count[k]

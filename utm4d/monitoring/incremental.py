@@ -131,24 +131,77 @@ class LossMonitor:
             pieces = pieces.take(first_of_pairs(pieces.sa, pieces.sb, s))
         self.pieces = pieces
 
-    def _near(self, grid: Grid | None, parent: np.ndarray, qkeys: np.ndarray, qparent: np.ndarray):
-        """(query segment, indexed segment) candidate pairs of query entries in ``grid``."""
+    def _near(self, grid: Grid | None, parent: np.ndarray, qkeys: np.ndarray, qparent: np.ndarray,
+              later: int = 0):
+        """(query segment, indexed segment) candidate pairs of query entries in ``grid`` (and in
+        the ``later`` time cells after theirs)."""
         if grid is None or grid.keys.shape[0] == 0 or qkeys.shape[0] == 0:
             e = np.empty(0, dtype=np.int64)
             return e, e
-        q, start, count = ranges_near(grid, qkeys)
+        q, start, count = ranges_near(grid, qkeys, later)
         which, pos = gather_ranges(start, count)
         return qparent[q[which]], parent[pos]  # parent: by sorted position
 
-    def _candidates(self, probe: Segments) -> tuple[np.ndarray, np.ndarray]:
-        """Pairs (probe index, current segment id) in neighbouring cells: every current segment
-        is found either in the static index (unless dirty) or in the dirty one."""
+    def _candidates(self, probe: Segments, later: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Pairs (probe index, current segment id) in neighbouring cells (up to ``later`` time
+        cells later): every current segment is found either in the static index (unless dirty)
+        or in the dirty one."""
         qparent, qcols = bin_entries(probe, self.bins)
         qkeys = self.static.binning.keys(qcols, clamp=True)
-        qi, si = self._near(self.static, self._static_parent, qkeys, qparent)
+        qi, si = self._near(self.static, self._static_parent, qkeys, qparent, later)
         keep = ~self.dirty[si]
-        qd, sd = self._near(self._dirty_grid, self._dirty_parent, qkeys, qparent)
+        qd, sd = self._near(self._dirty_grid, self._dirty_parent, qkeys, qparent, later)
         return np.concatenate([qi[keep], qd]), np.concatenate([si[keep], sd])
+
+    def near_later(self, rows: np.ndarray, later: float, threshold: float | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """(index into ``rows``, segment id) pairs, unique: the current segments of the other plans
+        that the segment starting at each waypoint row may come within ``threshold`` m of (default
+        the monitor's, at most its ``reach``) when it is flown later, its start and/or end by up
+        to ``later`` s (a delay, or a slow-down that stretches it). Found in the cells of its
+        entries and the time cells up to ``later`` after them, kept where the bounding balls are
+        that close and the times can overlap: a superset of every pair a delayed copy of these
+        segments is in loss with, without one query per delay."""
+        thr = self.threshold if threshold is None else float(threshold)
+        if thr > self.reach:
+            raise ValueError("threshold above the monitor's reach (its cells would be too small)")
+        e = np.empty(0, dtype=np.int64)
+        rows = np.asarray(rows, dtype=np.int64)
+        if self.static is None or rows.size == 0:
+            return e, e
+        base = self.seg.take(self.seg_of_row[rows])
+        cells = int(np.ceil(max(float(later), 0.0) / float(self.bins.widths[3]))) if self.bins.widths[3] > 0 else 0
+        qi, si = self._candidates(base, cells)
+        seg = self.seg
+        reach = (base.radius[qi] + seg.radius[si] + thr) * (1 + 1e-9) + 1e-9  # space first: it keeps fewest
+        d = base.mid[0, qi] - seg.mid[0, si]
+        d2 = d * d
+        d = base.mid[1, qi] - seg.mid[1, si]
+        d2 += d * d
+        d = base.mid[2, qi] - seg.mid[2, si]
+        d2 += d * d
+        k = np.flatnonzero(d2 < reach * reach)
+        qi, si = qi[k], si[k]
+        ok = (base.owner[qi] != seg.owner[si]) & (seg.t1[si] >= base.t0[qi]) & (seg.t0[si] <= base.t1[qi] + later)
+        return unique_pairs(qi[ok], si[ok], self.n_segments)
+
+    def probe_later(self, probe: Segments, base: np.ndarray, near: tuple[np.ndarray, np.ndarray],
+                    threshold: float | None = None) -> Pieces:
+        """:meth:`probe` of segments ``probe``, each a delayed or stretched copy of the segment
+        starting at row ``rows[base[i]]`` of a :meth:`near_later` query that returned ``near``
+        (with ``later`` covering the delays): the same pieces, from its candidates only."""
+        thr = self.threshold if threshold is None else float(threshold)
+        bq, bs = near
+        if len(probe) == 0 or bq.size == 0:
+            return Pieces.empty(with_ids=True)
+        order = np.argsort(bq, kind="stable")
+        bq, bs = bq[order], bs[order]
+        n_base = int(max(base.max(initial=-1), bq[-1])) + 1
+        start = np.searchsorted(bq, np.arange(n_base))
+        count = np.diff(np.r_[start, bq.shape[0]])[base]
+        qi = np.repeat(np.arange(len(probe)), count)
+        pos = np.repeat(start[base] - (np.cumsum(count) - count), count) + np.arange(qi.shape[0])
+        return cpa_pieces(probe, qi, self.seg, bs[pos], thr, with_ids=True, orient_ids=False)
 
     # -- queries and updates ---------------------------------------------------------------
 
