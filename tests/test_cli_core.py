@@ -178,6 +178,27 @@ def test_out_dir_is_a_file(tmp_path, capsys):
     assert rc == 2 and "not a directory" in err and f.read_text() == "x"
 
 
+def test_resolve_keeps_pushes_within_px4_unless_told_not_to(tmp_path, capsys):
+    """The default keeps every written plan within PX4's climb / descent rates, acceleration and
+    jerk (checked afterwards by utm4d.kinematics on the files); --dynamics max-speed is the
+    paper's rule, which here asks for climbs and descents PX4 does not fly."""
+    from utm4d.kinematics import traffic_over_limits
+
+    sc = load_plans([CROSSING])
+    before = Traffic.from_plans(sc.plans, 5.0)
+    got = {}
+    for dyn in ("px4", "max-speed"):
+        out_dir = tmp_path / dyn
+        rc, out, _ = run(["resolve", CROSSING, "-o", out_dir, "--json", "--dynamics", dyn], capsys)
+        summary = json.loads(out)
+        assert rc == 0 and summary["flown_losses"] == 0 and summary["dynamics"] == dyn
+        after = Traffic.from_plans(load_plans([out_dir]).plans, 5.0)
+        fast, dyn_over = traffic_over_limits(after.points, after.offsets, after.max_speed, reference=before.points)
+        assert int(dyn_over.sum()) == summary["plans_over_dynamic_limits"] and not fast.any()
+        got[dyn] = summary["plans_over_dynamic_limits"]
+    assert got["px4"] == 0 < got["max-speed"], got
+
+
 # ----------------------------------------------------------------------------------------------
 # Round trips
 
@@ -193,11 +214,15 @@ def test_resolve_shipped_scenario_round_trips(tmp_path, capsys, method, mode):
     assert list(summary) == [
         "mode", "method", "iterations", "initial_conflicts", "remaining_conflicts", "flown_losses",
         "closest_approach", "mean_deviation", "delayed_plans", "mean_delay", "max_delay", "seconds", "unresolved",
-        "plans_over_max_speed", "plans_over_dynamic_limits",
+        "plans_over_max_speed", "plans_over_dynamic_limits", "dynamics",
     ] + (["held_plans", "max_hold", "mean_hold", "pads", "stages", "budget_s", "budget_exhausted"]
          if mode == "continuous" else [])
     assert summary["remaining_conflicts"] == 0 and summary["unresolved"] == [] and summary["iterations"] >= 1
     assert summary["plans_over_max_speed"] == 0
+    if mode == "continuous":  # the default holds its pushes to PX4's limits; the paper's rule does not
+        assert summary["plans_over_dynamic_limits"] == 0 and summary["dynamics"] == "px4"
+    else:
+        assert summary["dynamics"] == "max-speed"
     assert summary["mean_deviation"] > 0 and summary["seconds"] >= 0 and summary["mode"] == mode
     assert sorted(p.name for p in out_dir.iterdir()) == sorted(f"{p.id}.yaml" for p in sc.plans)
     # the written plans load and keep their attributes; the flown paths are checked whatever the mode
@@ -295,7 +320,8 @@ def test_resolve_continuous_mode_clears_losses_between_samples(tmp_path, capsys)
 def test_resolve_altitude_band(tmp_path, capsys):
     """Vertical resolution of a crossing 10 m under a higher-priority drone, 20 m up: by default
     (floor at ENU z 0) over it, with ``--min-altitude none`` the paper's rule goes underground, and
-    a band that fits neither side turns the move horizontal. A reversed band: exit 2, nothing written."""
+    a band that fits neither side turns the move horizontal. A reversed band: exit 2, nothing written.
+    (Under the paper's max-speed rule: within PX4's descent rate no 50 s plan climbs 50 m and back.)"""
     f = write_crossing(tmp_path, 20.0, [[-250, 0, 30, 0], [250, 0, 30, 50]], [[0, -250, 20, 0], [0, 250, 20, 50]])
 
     def lowest_highest(out_dir):
@@ -305,7 +331,7 @@ def test_resolve_altitude_band(tmp_path, capsys):
     for name, extra in (("free", ["--min-altitude", "none"]), ("default", []),
                         ("band", ["--min-altitude", "5", "--max-altitude", "60"])):
         rc, out, _ = run(["resolve", f, "-o", tmp_path / name, "--json", "--direction", "vertical",
-                          "--mode", "continuous", *extra], capsys)
+                          "--mode", "continuous", "--dynamics", "max-speed", *extra], capsys)
         assert rc == 0 and json.loads(out)["remaining_conflicts"] == 0, out
     assert lowest_highest(tmp_path / "free")[0] < 0.0
     lo, hi = lowest_highest(tmp_path / "default")

@@ -455,10 +455,15 @@ def _geometric_exhaustive(*args, **kw):
     return dc.resolve_geometric(*args, detector=detect_exhaustive, **kw)
 
 
-@pytest.mark.parametrize("resolver", [_geometric_exhaustive, dc.resolve_continuous])
+def _continuous_max_speed(*args, **kw):
+    return dc.resolve_continuous(*args, dynamics=None, **kw)
+
+
+@pytest.mark.parametrize("resolver", [_geometric_exhaustive, _continuous_max_speed])
 def test_vertical_push_goes_over_the_partner_rather_than_under_the_floor(resolver):
     # the low-priority plan crosses 10 m below the high one: vertically it would be pushed down
-    # to 60 - 50 = 10 m; with a 30 m floor it must go over the partner instead
+    # to 60 - 50 = 10 m; with a 30 m floor it must go over the partner instead (the band's rule,
+    # under max_speed only: within PX4's rates a 50 s plan cannot climb 60 m and back)
     tr = crossing_pair(priority=(0, 1), z=(60.0, 70.0))
     free = resolver(tr, DELTA, TAU, direction="vertical")
     assert free.remaining.shape[0] == 0 and free.points[tr.owner == 0, 2].min() < 30.0  # would dive
@@ -540,3 +545,25 @@ def test_the_vectorised_taper_gives_what_the_distance_by_distance_one_gives():
         disp[idx] = np.round(vals) if trial % 3 == 0 else vals
         width = rng.integers(0, 12, lens.size)[plan]
         np.testing.assert_array_equal(taper(disp, plan, width), _taper_by_distance(disp, plan, width))
+
+
+def test_vertical_ramps_within_the_rates():
+    """ramp_z: every displaced row reaches its displacement (or more, the same way) from 0 and
+    back at the climb / descent rates, fixed rows stay, plans do not leak into each other; where
+    an up and a down ask more than the rates allow between them, the up gives way."""
+    from utm4d.deconfliction.feasibility import ramp_z
+
+    dz = np.array([0, 0, 0, 50, 0, 0, 0, 0, 0, 0, 0, 0, -30, 0, 0, 0, 0, 20, 0, -20, 0, 0], dtype=float)
+    plan = np.repeat([0, 1, 2], [10, 5, 7])
+    fixed = np.zeros(22, dtype=bool)
+    fixed[[0, 21]] = True
+    z = ramp_z(dz, plan, np.full(21, 5.0), 2.4, 1.2, fixed)
+    same = plan[1:] == plan[:-1]
+    rate = np.diff(z)[same] / 5.0
+    assert rate.max() <= 2.4 + 1e-9 and rate.min() >= -1.2 - 1e-9
+    assert z[fixed].tolist() == [0.0, 0.0]
+    assert z[12] == -30.0 and z[10] == pytest.approx(-18.0) and z[14] == pytest.approx(-6.0)  # down 6 m / 5 s, up 12
+    # 50 m up 3 rows after a fixed take-off: as high as 2.4 m/s allows there (36 m), higher after
+    assert z[3] == pytest.approx(36.0) and z[4] == pytest.approx(44.0)
+    assert z[19] == -20.0 and z[17] < 0.0  # the up (20 m) two rows before the down gives way
+    np.testing.assert_array_equal(ramp_z(np.zeros(5), np.zeros(5, dtype=int), np.full(4, 5.0), 2.4, 1.2), 0.0)

@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from utm4d import deconfliction as dc
 from utm4d.monitoring import LossMonitor, detect_continuous, detect_continuous_exhaustive, loss_pieces
 from utm4d.monitoring.continuous import segments_at
+from utm4d.kinematics import traffic_over_limits
 from utm4d.plans import SPEED_TOLERANCE, Traffic, resample
 
 DELTA, TAU = 50.0, 5.0
@@ -68,6 +69,10 @@ def check_resolution(traffic: Traffic, res: dc.Resolution, separation: float = D
             assert (p[:, 2] >= np.minimum(band[0], q[:, 2]) - 1e-9).all()
         # first and last waypoints keep their positions (take-off, landing)
         np.testing.assert_array_equal(p[[0, -1], :3], q[[0, -1], :3])
+    # and nothing asks more than PX4 flies (climb / descent rates, acceleration, jerk) where the
+    # filed plan did not already
+    over_speed, over_dyn = traffic_over_limits(pts, off, traffic.max_speed, reference=traffic.points)
+    assert not over_speed.any() and not over_dyn.any(), (np.flatnonzero(over_speed), np.flatnonzero(over_dyn))
 
 
 # ----------------------------------------------------------------------------------------------

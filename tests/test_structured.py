@@ -14,7 +14,7 @@ from utm4d.bench.structured import _task, make_traffic
 from utm4d.cli import main
 from utm4d.deconfliction.flows import heading_sector
 from utm4d.deconfliction.pads import Pad, find_pads, sequence_pads
-from utm4d.kinematics import HEADROOM, PX4_MPC_Z_VEL_MAX_DN, PX4_MPC_Z_VEL_MAX_UP
+from utm4d.kinematics import HEADROOM, PX4_MPC_Z_VEL_MAX_DN, PX4_MPC_Z_VEL_MAX_UP, traffic_over_limits
 from utm4d.plans import Traffic, resample
 from utm4d.structured import corridor_traffic, depot_traffic, mixed_speed_traffic
 
@@ -97,15 +97,27 @@ def test_head_on_flows_go_to_their_heading_layers_at_rates_a_multicopter_flies()
     assert flat.stages["layer"] == 0 and flat.points[:, 2].max() < 60.0 + 2 * spacing - 1.0
 
 
-def test_a_higher_priority_flow_keeps_its_altitude():
+@pytest.mark.parametrize("dynamics", [None, dc.PX4_DYNAMICS])
+def test_a_higher_priority_flow_keeps_its_altitude(dynamics):
+    """The westbound flow has priority: it keeps its plans, the eastbound one (whose heading's
+    layer is the base one) gives way by pushes. Under max_speed only, every loss is removed; held to
+    PX4's accelerations (3 m/s^2), the pushes of four head-on encounters in a row leave a pair
+    boxed in (a known limit: the layer stage does not yet move a base-layer flow out of the way
+    of a higher-priority one), and it is reported."""
     tr = _head_on_flows(n_each=4)
     prio = np.where(np.arange(tr.n_plans) % 2 == 1, 5, 0)  # the westbound flow has priority
     tr = Traffic.from_arrays(tr.ids, prio, tr.max_speed, [tr.plan_points(k) for k in range(tr.n_plans)])
-    res = dc.resolve_continuous(tr, DELTA, TAU)
+    res = dc.resolve_continuous(tr, DELTA, TAU, dynamics=dynamics)
     rev = res.revised(tr)
     for k in range(1, tr.n_plans, 2):
         assert np.array_equal(rev.plan_points(k), tr.plan_points(k))
-    assert flown_losses(rev.points, rev.offsets, DELTA)[0].shape[0] == 0
+    left = flown_losses(rev.points, rev.offsets, DELTA)[0]
+    if dynamics is None:
+        assert left.shape[0] == 0
+    else:
+        assert len({(u.plan, u.other) for u in res.unresolved}) == left.shape[0] <= 1
+        over_speed, over_dyn = traffic_over_limits(rev.points, rev.offsets, rev.max_speed, reference=tr.points)
+        assert not over_speed.any() and not over_dyn.any()
 
 
 def test_an_overtaker_gets_a_passing_lane_not_a_delay():

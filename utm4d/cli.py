@@ -452,7 +452,7 @@ def cmd_resolve(args: argparse.Namespace) -> int:
                 traffic, delta, tau, cell, args.direction, rounds, margin=margin, altitude_limits=limits,
                 clearance=args.clearance, zones=stage, layers=args.layers,
                 pads=pads if args.max_hold > 0 else False, max_hold=args.max_hold, budget=args.budget,
-                progress=progress,
+                progress=progress, dynamics=dc.PX4_DYNAMICS if args.dynamics == "px4" else None,
             )
         finally:
             if line is not None:
@@ -495,6 +495,7 @@ def cmd_resolve(args: argparse.Namespace) -> int:
         "unresolved": [u.as_dict() for u in res.unresolved],
         "plans_over_max_speed": int(over_speed.sum()),
         "plans_over_dynamic_limits": int(over_dyn.sum()),
+        "dynamics": args.dynamics if mode == "continuous" else "max-speed",  # the paper's rule: max_speed only
     }
     if mode == "continuous" and res.hold is not None:  # issue 26: ground holds at pads, the stages
         held = res.hold[res.hold > 1e-9]
@@ -1036,6 +1037,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-hold", type=NONNEGATIVE, default=3600.0, metavar="S",
                    help="continuous mode: longest ground hold that sequences take-offs and landings at a shared "
                         "pad (the scenario's pads:, else found), s (default %(default)g; 0: no ground holds)")
+    p.add_argument("--dynamics", choices=["px4", "max-speed"], default="px4",
+                   help="continuous mode: what a push may ask of a drone: px4 (default): within max_speed and "
+                        "PX4's climb and descent rates (80 %%), acceleration and jerk limits (MPC_*, defaults), "
+                        "plans a multicopter flies as planned; max-speed: the paper's rule, max_speed only")
     p.add_argument("-o", "--out", dest="out_dir", required=True, metavar="OUT_DIR",
                    help="output directory: OUT_DIR/<id>.yaml per plan (created; written only if all input is valid)")
 

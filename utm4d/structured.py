@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from .deconfliction.pads import Pad
+from .kinematics import HEADROOM, PX4_MPC_Z_VEL_MAX_DN, PX4_MPC_Z_VEL_MAX_UP
 from .plans import Traffic
 
 CORRIDOR_HEADINGS = (0.0, 45.0, 90.0, 135.0)  # deg (from east, counter-clockwise)
@@ -125,7 +126,9 @@ def mixed_speed_traffic(n: int, seed: int = 0, *, width: float = 4000.0, height:
                         horizon: float = 100.0, tau: float = 5.0, climb_fraction: float = 0.3) -> Traffic:
     """``n`` random straight legs in a ``width`` x ``width`` x ``height`` m box over ``horizon`` s,
     each at its own cruise speed (uniform in ``speeds``), random phases in [0, tau), a
-    ``climb_fraction`` of them climbing or descending (at most half their speed vertically)."""
+    ``climb_fraction`` of them climbing or descending (at most half their speed vertically, and
+    within :data:`~utm4d.kinematics.HEADROOM` of PX4's climb and descent rates: plans a drone can
+    fly, as an operator would file them)."""
     if n < 0 or not (width > 0 and height >= 0 and 0 < speeds[0] <= speeds[1] <= max_speed and horizon > 0 and tau > 0):
         raise ValueError("mixed_speed_traffic: needs n >= 0, width > 0, 0 < speeds <= max_speed, horizon, tau > 0")
     rng = np.random.default_rng(seed)
@@ -134,7 +137,9 @@ def mixed_speed_traffic(n: int, seed: int = 0, *, width: float = 4000.0, height:
     length = speed * tau * (k - 1)
     z0 = rng.uniform(0.0, height, n)
     z1 = np.where(rng.uniform(0.0, 1.0, n) < climb_fraction, rng.uniform(0.0, height, n), z0)
-    dz = np.clip(z1 - z0, -0.5 * length, 0.5 * length)
+    duration = tau * (k - 1)
+    dz = np.clip(z1 - z0, -np.minimum(0.5 * length, HEADROOM * PX4_MPC_Z_VEL_MAX_DN * duration),
+                 np.minimum(0.5 * length, HEADROOM * PX4_MPC_Z_VEL_MAX_UP * duration))
     lh = np.sqrt(length ** 2 - dz ** 2)
     heading = rng.uniform(0.0, 2 * np.pi, n)
     disp = np.stack([lh * np.cos(heading), lh * np.sin(heading), dz], axis=1)

@@ -35,6 +35,7 @@ from .continuous import (
     resolve_continuous,
 )
 from .deviation import mean_deviation
+from .feasibility import PX4_DYNAMICS
 from .timeshift import resolve_timeshift
 from .waypoint import (
     SQUEEZE_RATIO,
@@ -44,7 +45,7 @@ from .waypoint import (
 )
 
 __all__ = [
-    "DEFAULT_CLEARANCE", "DEFAULT_MAX_DELAY", "DEFAULT_MIN_ALTITUDE", "DEFAULT_ROUNDS", "DIRECTIONS",
+    "DEFAULT_CLEARANCE", "DEFAULT_MAX_DELAY", "DEFAULT_MIN_ALTITUDE", "DEFAULT_ROUNDS", "DIRECTIONS", "PX4_DYNAMICS",
     "SEPARATION_EPSILON", "SQUEEZE_RATIO", "Detector", "Resolution", "Unresolved", "grid_detector",
     "mean_deviation", "redetect", "resolve_alternating", "resolve_continuous", "resolve_geometric",
     "resolve_timeshift", "separation_displacements", "unique_sorted",

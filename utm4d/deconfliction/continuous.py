@@ -50,6 +50,7 @@ import numpy as np
 from ..arrays import unique_inverse, unique_pairs
 from ..monitoring import LossMonitor, Pieces, merge_pieces
 from ..monitoring.continuous import Segments, _segments_from, cpa_pieces
+from ..kinematics import DynamicLimits
 from ..plans import Traffic
 from .common import (
     DIRECTIONS,
@@ -59,7 +60,7 @@ from .common import (
     unique_sorted,
     z_band,
 )
-from .feasibility import apply_feasible
+from .feasibility import PX4_DYNAMICS, apply_feasible
 from .flows import DEFAULT_LAYERS, lane_moves, layer_moves
 from .pads import DEFAULT_MAX_HOLD, sequence_pads
 from .waypoint import aggregate, pair_weights
@@ -265,6 +266,7 @@ def resolve_continuous(
     max_hold: float = DEFAULT_MAX_HOLD,
     budget: float | None = None,
     progress: Callable[[int, int], None] | None = None,
+    dynamics: DynamicLimits | None = PX4_DYNAMICS,
 ) -> Resolution:
     """Resolve every loss of separation of the interpolated plans (see the module docstring).
 
@@ -277,6 +279,9 @@ def resolve_continuous(
     ``altitude_limits`` (lowest, highest ENU z, m) as in :func:`resolve_geometric`.
     ``zones``: a :class:`~utm4d.deconfliction.zones.ZoneStage` (UAS geographical zones), run
     once per round after the pair stages; the loop goes on while either has work left.
+    ``dynamics``: what a push may ask of a drone beyond its max_speed (climb and descent rates,
+    acceleration, jerk: :mod:`.feasibility`), PX4's defaults unless given; None: max_speed only
+    (the paper's rule; plans PX4 may not fly as planned).
 
     Returns a :class:`Resolution` with the same rows as the input (times may be later),
     ``remaining`` the (segment-start row) pairs of the pieces left, ``delay`` per plan,
@@ -336,7 +341,8 @@ def resolve_continuous(
     if layers >= 2 and direction == "joint":
         _flow_stage(traffic, points, monitor, fixed, trig, target, layers, band, stages)
     # -- hook: UAS geographical zones (deconfliction.zones.ZoneStage) ----------------------------
-    zone_open = zones is not None and zones.start(traffic, points, frozen, fixed, band, start_later, delays, stages)
+    zone_open = zones is not None and zones.start(traffic, points, frozen, fixed, band, start_later, delays, stages,
+                                                   dynamics)
     out_of_time = False
     while (len(monitor.pieces) or zone_open) and rounds < max_iterations:
         if deadline is not None and time.perf_counter() > deadline:
@@ -405,7 +411,8 @@ def resolve_continuous(
             if rows.shape[0]:
                 for c in range(4):
                     stages[PUSH_KINDS[c]] += int(np.count_nonzero(kinds[inv[sel]] == c))
-                _, block, moved = apply_feasible(traffic, points, rows, disp, fixed, partial=True, z_limits=band)
+                _, block, moved = apply_feasible(traffic, points, rows, disp, fixed, partial=True, z_limits=band,
+                                                 dynamics=dynamics)
                 infeasible[block] = True
                 if moved.shape[0]:
                     changed.append(moved)
@@ -421,7 +428,7 @@ def resolve_continuous(
     pc = _below(monitor.pieces, trig)
     left = merge_pieces(pc, {})
     unresolved = _describe(traffic, points, left, pc, book, frozen, fixed, infeasible, rounds, n_plans,
-                           budget if out_of_time else None, pad_reports)
+                           budget if out_of_time else None, pad_reports, dynamics is not None)
     if zones is not None:  # hook: what is left inside a prohibited zone, and why
         unresolved += zones.finish(points)
     remaining = np.stack(unique_pairs(pc.ia, pc.ib, n, ordered=False), axis=1)
@@ -710,9 +717,10 @@ def _time_stage(
 def _describe(
     traffic: Traffic, points: np.ndarray, left: Any, pc: Pieces, book: _PairBook, frozen: np.ndarray,
     fixed: np.ndarray, infeasible: np.ndarray, rounds: int, n_plans: int, budget: float | None = None,
-    pad_reports: list | None = None,
+    pad_reports: list | None = None, px4: bool = True,
 ) -> list[Unresolved]:
-    """One :class:`Unresolved` per plan pair still in loss: where they are closest, and why."""
+    """One :class:`Unresolved` per plan pair still in loss: where they are closest, and why
+    (``px4``: the pushes were held to PX4's limits too)."""
     ids, prio, offsets = traffic.ids, traffic.priority, traffic.offsets
     if len(left) == 0:
         return []
@@ -742,7 +750,8 @@ def _describe(
         elif gave_up:
             higher = ids[b] if prio[b] > prio[a] else ids[a] if prio[a] > prio[b] else None
             boxed = f" (boxed in by higher-priority {higher})" if higher else ""
-            reason = (f"{where}: no push within max_speed and no delay up to "
+            within = "max_speed and PX4's climb, descent and acceleration limits" if px4 else "max_speed"
+            reason = (f"{where}: no push within {within} and no delay up to "
                       f"{DELAYS[-1]:g} s x {TIME_ROUNDS} separates them{boxed}")
         elif budget is not None:
             reason = f"{where}, still in loss when the time budget of {budget:g} s ran out ({rounds} rounds)"

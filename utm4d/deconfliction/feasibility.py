@@ -1,19 +1,84 @@
-"""Feasibility of a revision (paper 3.1.2, last paragraph): every segment within its max_speed.
+"""Feasibility of a revision (paper 3.1.2, last paragraph): every segment within its max_speed,
+and within what a multicopter under PX4 offboard control flies.
 
 A displaced waypoint that breaks a plan's max_speed has its displacement spread over its
 neighbours with a linear taper whose half-width doubles until the plan is feasible; a plan that
-cannot be made feasible keeps its previous positions and is reported.
+cannot be made feasible keeps its previous positions and is reported. Feasible also means, with
+``dynamics`` (e.g. PX4's limits, :data:`PX4_DYNAMICS`, the continuous resolver's default): climbs and
+descents within :data:`~utm4d.kinematics.HEADROOM` of ``MPC_Z_VEL_MAX_UP`` / ``_DN``, knot
+accelerations within ``MPC_ACC_HOR`` / ``MPC_ACC_UP_MAX`` / ``MPC_ACC_DOWN_MAX`` and jerks within
+``MPC_JERK_AUTO`` (finite differences, as :mod:`utm4d.kinematics` measures them); a segment or
+knot the plan already asks more of is held to what it asks now (the move does not make it worse).
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from ..kinematics import HEADROOM, DynamicLimits
 from ..plans import SPEED_TOLERANCE, Traffic
 from .common import plan_rows, unique_sorted
 
 
 TAPER_CANDIDATES = 4_000_000  # (source, neighbour) pairs held at once by the vectorised taper
+PX4_DYNAMICS = DynamicLimits(1.0)  # PX4's defaults (max_speed unused: each plan has its own)
+_TOL = 1e-6  # relative slack on the dynamic limits (rounding)
+
+
+def ramp_z(dz: np.ndarray, plan: np.ndarray, dt: np.ndarray, climb: float, descent: float,
+           fixed: np.ndarray | None = None) -> np.ndarray:
+    """The vertical displacement of every row (n,) given the displacements ``dz`` (m, 0: none)
+    of some rows of whole plans (``plan`` (n,), contiguous; ``dt`` (n-1,) s between consecutive
+    rows), climbing and descending no faster than ``climb`` / ``descent`` (m/s): at least ``dz``
+    where it is > 0, at most where < 0, 0 at ``fixed`` rows, and as close to 0 as that allows
+    elsewhere (the smallest such profile: 0 clipped between the lowest and the highest level the
+    displaced rows leave each row). Where two displaced rows ask more than the rates allow
+    between them, the upward one gives way. Vectorised: running extrema per direction, plans
+    kept apart by a gap no ramp spans."""
+    n = dz.shape[0]
+    if n == 0:
+        return dz.copy()
+    same = plan[1:] == plan[:-1]
+    gap = 1e6 * (1.0 + np.abs(dz).max(initial=0.0))  # larger than any ramp within one plan
+    jump = np.cumsum(np.r_[True, ~same]) * gap
+
+    def dist(rate: float) -> np.ndarray:  # cumulative m a ramp at ``rate`` covers, with plan gaps
+        return np.r_[0.0, np.cumsum(np.where(same, rate * dt, 0.0))] + jump
+
+    up, down = dist(climb), dist(descent)
+    fx = np.zeros(n, dtype=bool) if fixed is None else fixed
+    pos = np.where(fx, 0.0, np.where(dz > 0, dz, -np.inf))
+    neg = np.where(fx, 0.0, np.where(dz < 0, dz, np.inf))
+    # the lowest level allowed: climbed to each raised row from before, descending after it
+    low = np.maximum(np.maximum.accumulate(pos + down) - down,
+                     (np.maximum.accumulate((pos - up)[::-1]) + up[::-1])[::-1])
+    # the highest: descended to each lowered row from before, climbing back after it
+    high = np.minimum(np.minimum.accumulate(neg - up) + up,
+                      (np.minimum.accumulate((neg + down)[::-1]) - down[::-1])[::-1])
+    return np.minimum(np.maximum(0.0, low), high)
+
+
+def _kinematics(pos: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per segment velocity (K-1, 3), per inner knot acceleration (K-2, 3), per knot pair jerk
+    (K-3,) of consecutive rows ``pos`` (K, 3) with segment durations ``dt`` (K-1,) (finite
+    differences across plan boundaries too: the caller masks them)."""
+    vel = np.diff(pos, axis=0) / dt[:, None]
+    acc = np.diff(vel, axis=0) / (0.5 * (dt[1:] + dt[:-1]))[:, None]
+    jerk = np.linalg.norm(np.diff(acc, axis=0), axis=1) / dt[1:-1] if acc.shape[0] > 1 else np.zeros(0)
+    return vel, acc, jerk
+
+
+def _demands(vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray, lim: DynamicLimits
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What segments, knots and knot pairs ask, as fractions of the limits (> 1: over)."""
+    vz = vel[:, 2]
+    rate = np.maximum(np.maximum(vz, 0.0) / (HEADROOM * lim.max_climb), np.maximum(-vz, 0.0) / (HEADROOM * lim.max_descent))
+    az = acc[:, 2]
+    knot = np.maximum(np.linalg.norm(acc[:, :2], axis=1) / lim.max_acc_hor,
+                      np.where(az >= 0.0, az / lim.max_acc_up, -az / lim.max_acc_down))
+    return rate, knot, jerk / lim.max_jerk
 
 
 def taper(disp: np.ndarray, plan: np.ndarray, width: np.ndarray) -> np.ndarray:
@@ -86,8 +151,14 @@ def apply_feasible(
     frozen: np.ndarray,
     partial: bool = False,
     z_limits: tuple[float, float] | None = None,
+    dynamics: DynamicLimits | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Apply ``disp`` at ``rows`` to ``points`` in place, tapering per plan to respect max_speed.
+    """Apply ``disp`` at ``rows`` to ``points`` in place, tapering per plan to respect max_speed
+    and ``dynamics`` (None, the paper's rule: max_speed only; the continuous resolver passes
+    :data:`PX4_DYNAMICS` by default). With ``dynamics`` the vertical part is not tapered
+    but ramped in and out at the climb and descent rates (:func:`ramp_z`); a plan whose ramps
+    still ask too much (a climb on top of its own) is moved horizontally only this time (halving
+    the ramps instead left more pairs in loss on the structured traffic).
 
     With ``z_limits`` (ENU z, m) the tapered waypoints are clipped into that band (one below it,
     e.g. on the ground at the start, is never moved further down).
@@ -114,6 +185,13 @@ def apply_feasible(
     if z_limits is not None:
         z_lo = np.minimum(z_limits[0], base[:, 2])
         z_hi = np.maximum(z_limits[1], base[:, 2])
+    if dynamics is not None:  # what each segment / knot / knot pair may ask: the limit, or what it asks now
+        inner = np.r_[False, same[1:] & same[:-1], False]  # a knot with its plan's segment on each side
+        pair = np.r_[inner[:-1] & inner[1:], False]  # knots r and r + 1 both inner
+        rate, knot, jerk = _demands(*_kinematics(base, dt), dynamics)
+        allow_rate = np.maximum(1.0, rate) * (1 + _TOL)  # per segment (its first row)
+        allow_knot = np.maximum(1.0, np.r_[np.inf, knot, np.inf]) * (1 + _TOL)  # per knot row
+        allow_jerk = np.maximum(1.0, np.r_[np.inf, jerk, np.inf, np.inf][: R.shape[0]]) * (1 + _TOL)  # per pair (r, r + 1)
     n_rows = offsets[own + 1] - offsets[own]  # rows of each row's plan
     width = np.zeros(R.shape[0], dtype=np.int64)
     pending = np.ones(R.shape[0], dtype=bool)  # rows of plans not yet settled
@@ -122,7 +200,12 @@ def apply_feasible(
     rejected = np.zeros(traffic.n_plans, dtype=bool)
     while pending.any():
         sub = np.flatnonzero(pending)
-        Dt = taper(D[sub], own[sub], width[sub])
+        if dynamics is None or not math.isfinite(dynamics.max_climb + dynamics.max_descent):
+            Dt = taper(D[sub], own[sub], width[sub])
+        else:  # climbs and descents are far slower than the horizontal speed: ramps at their rates
+            Dt = taper(D[sub] * (1.0, 1.0, 0.0), own[sub], width[sub])
+            Dt[:, 2] = ramp_z(D[sub, 2], own[sub], dt[sub[:-1]], HEADROOM * dynamics.max_climb,
+                              HEADROOM * dynamics.max_descent, fixed[sub])
         Dt[fixed[sub]] = 0.0
         if z_limits is not None:
             Dt[:, 2] = np.clip(base[sub, 2] + Dt[:, 2], z_lo[sub], z_hi[sub]) - base[sub, 2]
@@ -132,13 +215,24 @@ def apply_feasible(
         bad_seg = seg & (v > limit[sub[:-1]])
         bad_plan = np.zeros(traffic.n_plans, dtype=bool)
         bad_plan[own[sub[:-1]][bad_seg]] = True
-        bad_row = bad_plan[own[sub]]
+        steep = np.zeros(traffic.n_plans, dtype=bool)  # over a climb or descent rate
+        if dynamics is not None and sub.size >= 2:
+            rate, knot, jerk = _demands(*_kinematics(new, dt[sub[:-1]]), dynamics)
+            steep[own[sub[:-1]][seg & (rate > allow_rate[sub[:-1]])]] = True
+            k_in = inner[sub[1:-1]] & seg[1:] & seg[:-1]  # the knot's two segments in sub
+            bad_plan[own[sub[1:-1]][k_in & (knot > allow_knot[sub[1:-1]])]] = True
+            if jerk.size:
+                j_in = pair[sub[1:-2]] & k_in[:-1] & k_in[1:]
+                bad_plan[own[sub[1:-2]][j_in & (jerk > allow_jerk[sub[1:-2]])]] = True
+        bad_row = (bad_plan | steep)[own[sub]]
         ok = ~bad_row
         final[sub[ok]] = Dt[ok]
         pending[sub[ok]] = False
-        # widen the taper of infeasible plans; give up once it spans the whole plan
+        # widen the taper of infeasible plans, give up once it spans the whole plan; a plan only
+        # too steep keeps its horizontal part only
         grow = sub[bad_row]
-        exhausted = width[grow] >= n_rows[grow] - 1
+        only_z = ~bad_plan[own[grow]]
+        exhausted = ~only_z & (width[grow] >= n_rows[grow] - 1)
         if partial:
             halve = grow[exhausted & (scale[grow] > 0.125)]
             D[halve] *= 0.5
@@ -146,8 +240,9 @@ def apply_feasible(
             exhausted &= ~np.isin(grow, halve)
         rejected[own[grow[exhausted]]] = True
         pending[grow[exhausted]] = False
-        g = grow[~exhausted]
+        g, z = grow[~exhausted & ~only_z], grow[only_z]
         width[g] = np.minimum(np.maximum(1, 2 * width[g]), n_rows[g] - 1)
+        D[z, 2] = 0.0  # (the next round may climb or descend from where this one leaves it)
     points[R, :3] = base + final
     applied = ~rejected[owner[rows]]
     # block the largest displacement of each rejected plan, so the next round tries without it

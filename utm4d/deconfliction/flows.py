@@ -132,6 +132,9 @@ def layer_moves(
         step = np.linalg.norm(np.diff(new[:, :3], axis=0), axis=1) / np.diff(tt)
         if (step > max_speed[p] * (1 + SPEED_TOLERANCE)).any():
             continue
+        vz, vz_was = np.diff(new[:, 2]) / np.diff(tt), np.diff(z_run) / np.diff(tt)
+        if ((vz > np.maximum(up_rate, vz_was) * (1 + 1e-6)) | (-vz > np.maximum(down_rate, -vz_was) * (1 + 1e-6))).any():
+            continue  # a run already climbing or descending: its ramps would ask more than PX4's rates
         rows = np.arange(lo + k0, lo + k1 + 1)
         moved = frac > 0
         out_rows.append(rows[moved])

@@ -92,8 +92,10 @@ class ZoneStage:
 
     def start(self, traffic: Traffic, points: np.ndarray, frozen: np.ndarray, fixed: np.ndarray,
               band: tuple[float, float] | None, may_start_later: np.ndarray, delays: np.ndarray,
-              stages: dict[str, int]) -> bool:
-        """Remember the problem; find the first infringements. True when there is work."""
+              stages: dict[str, int], dynamics: Any = None) -> bool:
+        """Remember the problem; find the first infringements. True when there is work.
+        ``dynamics``: the resolver's limits for the over / under moves (:mod:`.feasibility`)."""
+        self.dynamics = dynamics
         if self.starts.shape != (traffic.n_plans,):
             raise ValueError(f"zone starts must have shape ({traffic.n_plans},), got {self.starts.shape}")
         self.traffic, self.frozen, self.fixed = traffic, frozen, fixed
@@ -266,7 +268,7 @@ class ZoneStage:
             if nz.any():
                 rows, disp = aggregate(rows[nz], vecs[nz])
                 _, block, m = apply_feasible(self.traffic, points, rows, disp, self.fixed, partial=True,
-                                             z_limits=self.z_limits)
+                                             z_limits=self.z_limits, dynamics=self.dynamics)
                 self.infeasible[block] = True
                 moved.append(m)
         return unique_sorted(np.concatenate(moved)) if moved else np.empty(0, dtype=np.int64)

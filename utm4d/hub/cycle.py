@@ -374,13 +374,17 @@ def _resolve(traffic: Traffic, cfg: HubConfig, frozen: np.ndarray, zones: ZoneSt
     :mod:`utm4d.deconfliction.flows`, :mod:`~utm4d.deconfliction.pads`) are strategic, for plans
     before take-off (``utm4d resolve``), not for an estimate over the next minute: off here. The
     resolver stops at ``cycle_budget`` s (the cycle's deadline), what is left waits for the next cycle.
+    Its pushes are held to max_speed only (``dynamics=None``): each drone's revision is then made
+    feasible for that drone's own PX4 limits by :func:`splice_revision` (from where it is and how
+    fast it moves); ramping the pushes here as well cost the ring a second revision of ring0 and
+    2.09 m of tracking error against 0.67 m (mocked PX4, 2026-12-25).
     """
     common = dict(cell=cfg.cell, direction=cfg.direction, max_iterations=cfg.max_iterations, frozen=frozen,
                   margin=cfg.margin, altitude_limits=(cfg.min_altitude, cfg.max_altitude))
     if cfg.mode == "continuous":
         return resolve_continuous(traffic, cfg.safety_distance, cfg.tau, **common, clearance=cfg.clearance_m,
                                   trigger=cfg.trigger_m, pin_ends=False, may_start_later=False, zones=zones,
-                                  layers=0, pads=False, budget=cfg.cycle_budget_s)
+                                  layers=0, pads=False, budget=cfg.cycle_budget_s, dynamics=None)
     separation = cfg.safety_distance + cfg.margin
     return resolve_geometric(traffic, cfg.safety_distance, cfg.tau, **common,
                              detector=grid_detector(traffic, separation, cfg.tau, cfg.cell))
