@@ -17,6 +17,7 @@ from utm4d.cli import main
 from utm4d.deconfliction import resolve_continuous
 from utm4d.deconfliction.zones import ZoneStage
 from utm4d.monitoring import detect_continuous
+from utm4d.kinematics import traffic_over_limits
 from utm4d.plans import SPEED_TOLERANCE, Traffic, load_plans, resample
 from utm4d.zones import Period, ZoneIndex, detect_zones
 from utm4d.zones.synthetic import enu_zone, random_zones
@@ -215,6 +216,10 @@ def test_resolved_plans_stay_out_of_random_zones(seed, n_zones, n_plans):
     assert len(detect_continuous(rv.points, rv.owner, rv.offsets, 10.0, 5.0)) == 0
     assert speeds_ok(rv)
     assert not res.unresolved
+    # and, the resolver's default, nothing asks more than PX4 flies: the pushes, the passes over
+    # and under, and the routes round an outline alike
+    _, over = traffic_over_limits(rv.points, rv.offsets, rv.max_speed, reference=tr.points)
+    assert not over.any(), np.flatnonzero(over)
 
 
 @settings(max_examples=15, deadline=None)
@@ -276,3 +281,21 @@ def test_route_geometry_matches_shapely(seed):
             mid = xy[len(xy) // 2, 1]  # the way round goes by the side asked
             assert (mid > poly.centroid.y) == (side == 0), (side, mid, poly.centroid.y)
     assert seen == {False, True}
+
+
+def test_a_route_round_a_zone_is_checked_against_px4_when_the_resolver_is():
+    """The routes round an outline keep the resolver's dynamics: a kink within max_speed that asks
+    5 m/s^2 sideways (over MPC_ACC_HOR's 3) is refused under PX4's limits, taken under max_speed only."""
+    from utm4d.deconfliction import PX4_DYNAMICS
+
+    wp = resample(np.array([[0.0, 0, 50, 0.0], [500.0, 0, 50, 50.0]]), 5.0)  # 10 m/s east, 11 waypoints
+    tr = Traffic.from_arrays(["a"], [0], [20.0], [wp])
+    stage = ZoneStage(ZoneIndex.from_zones([enu_zone("Z", ORIGIN, circle=(1000.0, 1000.0, 50.0))], ORIGIN),
+                      np.full(1, np.nan), 10.0)
+    new = tr.points[4:7, :3].copy()
+    new[1, 1] += 62.5  # 12.5 m/s sideways for 5 s and back: 5 m/s^2 at the kink, within 20 m/s
+    limit = 20.0 * (1 + SPEED_TOLERANCE)
+    for dynamics, ok in ((None, True), (PX4_DYNAMICS, False)):
+        stage.dynamics = dynamics
+        assert stage._flyable(tr.points, new, 4, 6, 0, 10, limit) is ok
+    assert stage._flyable(tr.points, tr.points[4:7, :3], 4, 6, 0, 10, limit)  # as filed: fine

@@ -143,6 +143,18 @@ def _taper_by_distance(disp: np.ndarray, plan: np.ndarray, width: np.ndarray) ->
     return out
 
 
+def asks_no_more(new: np.ndarray, old: np.ndarray, dt: np.ndarray, lim: DynamicLimits) -> bool:
+    """Do consecutive waypoints ``new`` (K, 3) m of one plan, ``dt`` (K-1,) s apart, ask no more
+    of a drone than ``lim`` (climb / descent rates at :data:`~utm4d.kinematics.HEADROOM`,
+    accelerations, jerk), or than the same rows ``old`` asked where they already asked more?"""
+    if new.shape[0] < 2:
+        return True
+    for now, before in zip(_demands(*_kinematics(new, dt), lim), _demands(*_kinematics(old, dt), lim)):
+        if (now > np.maximum(1.0, before) * (1 + _TOL)).any():
+            return False
+    return True
+
+
 def apply_feasible(
     traffic: Traffic,
     points: np.ndarray,

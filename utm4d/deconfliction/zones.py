@@ -38,7 +38,7 @@ from ..zones import PROHIBITED, ZoneIndex, ZonePieces, merge_events, zone_pieces
 from ..zones.detect import horizontal_intervals
 from .common import Unresolved, unique_sorted
 from .continuous import DEFAULT_CLEARANCE, MAX_FIRST_GAIN, _probe_segments
-from .feasibility import apply_feasible
+from .feasibility import apply_feasible, asks_no_more
 from .waypoint import aggregate
 
 OPTIONS = ("left", "right", "over", "under")
@@ -87,6 +87,7 @@ class ZoneStage:
         self.pieces = ZonePieces.empty()
         self.retries = 0
         self.allow_delay = allow_delay
+        self.dynamics: Any = None  # the resolver's, from start()
 
     # -- the hook called by resolve_continuous -------------------------------------------------
 
@@ -291,6 +292,20 @@ class ZoneStage:
         np.maximum.at(deepest, g_of, depth)
         return np.maximum(np.column_stack([req.deviation[0], req.deviation[1]]), deepest[:, None])
 
+    def _flyable(self, points: np.ndarray, new: np.ndarray, a: int, b: int, lo_row: int, hi_row: int,
+                 limit: float) -> bool:
+        """Are rows ``a`` .. ``b`` of a plan at ``new`` (m) within ``limit`` (m/s), and, with the
+        resolver's ``dynamics``, within PX4's rates, accelerations and jerk with their neighbours?"""
+        t = points[a: b + 1, 3]
+        if not (np.linalg.norm(np.diff(new, axis=0), axis=1) / np.diff(t) <= limit).all():
+            return False
+        if self.dynamics is None:
+            return True
+        lo, hi = max(a - 2, lo_row), min(b + 2, hi_row)
+        ext = points[lo: hi + 1, :3].copy()
+        ext[a - lo: b - lo + 1] = new
+        return asks_no_more(ext, points[lo: hi + 1, :3], np.diff(points[lo: hi + 1, 3]), self.dynamics)
+
     def _obstacle(self, v: int, z_lo: float, z_hi: float) -> Any:
         """The convex hull of grown volume ``v`` and of every grown volume it touches within the
         altitudes [z_lo, z_hi], transitively: one obstacle to go round."""
@@ -355,13 +370,12 @@ class ZoneStage:
                 xy = _along_hull(ring, points[a: b + 1], side)
                 if xy is None:
                     return None
-                dt = np.diff(points[a: b + 1, 3])
                 new = points[a: b + 1, :3].copy()
                 new[1:-1, :2] = xy
-                if (np.linalg.norm(np.diff(new, axis=0), axis=1) / dt <= limit).all():
+                if self._flyable(points, new, a, b, lo_row, hi_row, limit):
                     break
                 new[1:-1, 2] = self.traffic.points[a + 1: b, 2]
-                if (np.linalg.norm(np.diff(new, axis=0), axis=1) / dt <= limit).all():
+                if self._flyable(points, new, a, b, lo_row, hi_row, limit):
                     break
                 earlier, later = a > lo_row and not blocked[a], b < hi_row and not blocked[b]
                 if not (earlier or later) or a - i0 + i1 - b < -2 * MAX_WIDEN:
