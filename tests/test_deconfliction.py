@@ -567,3 +567,6 @@ def test_vertical_ramps_within_the_rates():
     assert z[3] == pytest.approx(36.0) and z[4] == pytest.approx(44.0)
     assert z[19] == -20.0 and z[17] < 0.0  # the up (20 m) two rows before the down gives way
     np.testing.assert_array_equal(ramp_z(np.zeros(5), np.zeros(5, dtype=int), np.full(4, 5.0), 2.4, 1.2), 0.0)
+    # a plan of ten days raised 50 m at its last row, the next plan 1 s later: nothing leaks
+    long = ramp_z(np.array([0.0, 50.0, 0.0, 0.0]), np.array([0, 0, 1, 1]), np.array([864000.0, 1.0, 5.0]), 2.4, 1.2)
+    assert long.tolist() == [0.0, 50.0, 0.0, 0.0]

@@ -114,14 +114,30 @@ class Profile:
     jerk: np.ndarray  # (n-3,) m/s^3 between knots 1..n-2
 
 
+def differences(pos: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Finite differences of consecutive positions ``pos`` (n, 3) m, ``dt`` (n-1,) s apart:
+    segment velocities (n-1, 3) m/s, knot accelerations (n-2, 3) m/s^2 at knots 1..n-2, jerks
+    (n-3,) m/s^3 between them (a duration <= 0 counts as infinite)."""
+    v = np.diff(pos, axis=0) / np.where(dt > 0, dt, np.inf)[:, None]
+    mid = 0.5 * (dt[1:] + dt[:-1])
+    acc = np.diff(v, axis=0) / np.where(mid > 0, mid, np.inf)[:, None]
+    jerk = np.linalg.norm(np.diff(acc, axis=0), axis=1) / np.where(dt[1:-1] > 0, dt[1:-1], np.inf)
+    return v, acc, jerk
+
+
+def knot_demand(acc: np.ndarray, lim: DynamicLimits) -> np.ndarray:
+    """(k,) what knot accelerations ``acc`` (k, 3) ask, as a fraction of ``lim`` (> 1: over):
+    the horizontal part against MPC_ACC_HOR, the vertical against MPC_ACC_UP_MAX / _DOWN_MAX."""
+    az = acc[:, 2]
+    return np.maximum(np.linalg.norm(acc[:, :2], axis=1) / lim.max_acc_hor,
+                      np.where(az >= 0, az / lim.max_acc_up, -az / lim.max_acc_down))
+
+
 def profile(wp: np.ndarray) -> Profile:
     """The plan's segment speeds, knot accelerations and jerks (``wp`` (n, 4) x, y, z m, t s)."""
     wp = np.asarray(wp, dtype=float)
     dt = np.diff(wp[:, 3])
-    v = np.diff(wp[:, :3], axis=0) / np.where(dt > 0, dt, np.inf)[:, None]
-    mid = 0.5 * (dt[1:] + dt[:-1])
-    acc = np.diff(v, axis=0) / np.where(mid > 0, mid, np.inf)[:, None]
-    jerk = np.linalg.norm(np.diff(acc, axis=0), axis=1) / np.where(dt[1:-1] > 0, dt[1:-1], np.inf)
+    v, acc, jerk = differences(wp[:, :3], dt)
     return Profile(dt, np.linalg.norm(v, axis=1), acc, jerk)
 
 
@@ -130,10 +146,7 @@ def _knot_excess(pr: Profile, lim: DynamicLimits) -> np.ndarray:
     n = pr.dt.shape[0] + 1
     out = np.full(n, -1.0)
     if pr.acc.shape[0]:
-        hor = np.linalg.norm(pr.acc[:, :2], axis=1) / lim.max_acc_hor
-        az = pr.acc[:, 2]
-        ver = np.where(az >= 0, az / lim.max_acc_up, -az / lim.max_acc_down)
-        out[1:-1] = np.maximum(hor, ver) - 1.0
+        out[1:-1] = knot_demand(pr.acc, lim) - 1.0
     if pr.jerk.shape[0]:
         j = pr.jerk / lim.max_jerk - 1.0
         out[1:-2] = np.maximum(out[1:-2], j)
@@ -320,9 +333,7 @@ def traffic_over_limits(points: np.ndarray, offsets: np.ndarray, max_speed: np.n
         pr = profile(pts)  # across plan boundaries too: masked below
         ex = np.full(pts.shape[0], -1.0)
         if pr.acc.shape[0]:
-            hor = np.linalg.norm(pr.acc[:, :2], axis=1) / lim.max_acc_hor
-            az = pr.acc[:, 2]
-            ex[1:-1] = np.maximum(hor, np.where(az >= 0, az / lim.max_acc_up, -az / lim.max_acc_down)) - 1.0
+            ex[1:-1] = knot_demand(pr.acc, lim) - 1.0
         jerk = np.full(pts.shape[0], -1.0)
         if pr.jerk.shape[0]:
             jerk[1:-2] = pr.jerk / lim.max_jerk - 1.0

@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from ..kinematics import HEADROOM, DynamicLimits
+from ..kinematics import HEADROOM, DynamicLimits, differences, knot_demand
 from ..plans import SPEED_TOLERANCE, Traffic
 from .common import plan_rows, unique_sorted
 
@@ -36,12 +36,13 @@ def ramp_z(dz: np.ndarray, plan: np.ndarray, dt: np.ndarray, climb: float, desce
     elsewhere (the smallest such profile: 0 clipped between the lowest and the highest level the
     displaced rows leave each row). Where two displaced rows ask more than the rates allow
     between them, the upward one gives way. Vectorised: running extrema per direction, plans
-    kept apart by a gap no ramp spans."""
+    kept apart by a gap larger than any displacement."""
     n = dz.shape[0]
     if n == 0:
         return dz.copy()
     same = plan[1:] == plan[:-1]
-    gap = 1e6 * (1.0 + np.abs(dz).max(initial=0.0))  # larger than any ramp within one plan
+    # a row of another plan is at least ``gap`` of ramp away: more than any displacement reaches
+    gap = 1e6 * (1.0 + np.abs(dz).max(initial=0.0))
     jump = np.cumsum(np.r_[True, ~same]) * gap
 
     def dist(rate: float) -> np.ndarray:  # cumulative m a ramp at ``rate`` covers, with plan gaps
@@ -60,25 +61,15 @@ def ramp_z(dz: np.ndarray, plan: np.ndarray, dt: np.ndarray, climb: float, desce
     return np.minimum(np.maximum(0.0, low), high)
 
 
-def _kinematics(pos: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per segment velocity (K-1, 3), per inner knot acceleration (K-2, 3), per knot pair jerk
-    (K-3,) of consecutive rows ``pos`` (K, 3) with segment durations ``dt`` (K-1,) (finite
-    differences across plan boundaries too: the caller masks them)."""
-    vel = np.diff(pos, axis=0) / dt[:, None]
-    acc = np.diff(vel, axis=0) / (0.5 * (dt[1:] + dt[:-1]))[:, None]
-    jerk = np.linalg.norm(np.diff(acc, axis=0), axis=1) / dt[1:-1] if acc.shape[0] > 1 else np.zeros(0)
-    return vel, acc, jerk
-
-
-def _demands(vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray, lim: DynamicLimits
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """What segments, knots and knot pairs ask, as fractions of the limits (> 1: over)."""
+def _demands(pos: np.ndarray, dt: np.ndarray, lim: DynamicLimits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What the segments (climb / descent at :data:`~utm4d.kinematics.HEADROOM` of the rates),
+    the inner knots (acceleration) and the knot pairs (jerk) of consecutive rows ``pos`` (K, 3),
+    ``dt`` (K-1,) s apart, ask, as fractions of ``lim`` (> 1: over; across plan boundaries too:
+    the caller masks them)."""
+    vel, acc, jerk = differences(pos, dt)
     vz = vel[:, 2]
     rate = np.maximum(np.maximum(vz, 0.0) / (HEADROOM * lim.max_climb), np.maximum(-vz, 0.0) / (HEADROOM * lim.max_descent))
-    az = acc[:, 2]
-    knot = np.maximum(np.linalg.norm(acc[:, :2], axis=1) / lim.max_acc_hor,
-                      np.where(az >= 0.0, az / lim.max_acc_up, -az / lim.max_acc_down))
-    return rate, knot, jerk / lim.max_jerk
+    return rate, knot_demand(acc, lim), jerk / lim.max_jerk
 
 
 def taper(disp: np.ndarray, plan: np.ndarray, width: np.ndarray) -> np.ndarray:
@@ -149,7 +140,7 @@ def asks_no_more(new: np.ndarray, old: np.ndarray, dt: np.ndarray, lim: DynamicL
     accelerations, jerk), or than the same rows ``old`` asked where they already asked more?"""
     if new.shape[0] < 2:
         return True
-    for now, before in zip(_demands(*_kinematics(new, dt), lim), _demands(*_kinematics(old, dt), lim)):
+    for now, before in zip(_demands(new, dt, lim), _demands(old, dt, lim)):
         if (now > np.maximum(1.0, before) * (1 + _TOL)).any():
             return False
     return True
@@ -200,7 +191,7 @@ def apply_feasible(
     if dynamics is not None:  # what each segment / knot / knot pair may ask: the limit, or what it asks now
         inner = np.r_[False, same[1:] & same[:-1], False]  # a knot with its plan's segment on each side
         pair = np.r_[inner[:-1] & inner[1:], False]  # knots r and r + 1 both inner
-        rate, knot, jerk = _demands(*_kinematics(base, dt), dynamics)
+        rate, knot, jerk = _demands(base, dt, dynamics)
         allow_rate = np.maximum(1.0, rate) * (1 + _TOL)  # per segment (its first row)
         allow_knot = np.maximum(1.0, np.r_[np.inf, knot, np.inf]) * (1 + _TOL)  # per knot row
         allow_jerk = np.maximum(1.0, np.r_[np.inf, jerk, np.inf, np.inf][: R.shape[0]]) * (1 + _TOL)  # per pair (r, r + 1)
@@ -229,7 +220,7 @@ def apply_feasible(
         bad_plan[own[sub[:-1]][bad_seg]] = True
         steep = np.zeros(traffic.n_plans, dtype=bool)  # over a climb or descent rate
         if dynamics is not None and sub.size >= 2:
-            rate, knot, jerk = _demands(*_kinematics(new, dt[sub[:-1]]), dynamics)
+            rate, knot, jerk = _demands(new, dt[sub[:-1]], dynamics)
             steep[own[sub[:-1]][seg & (rate > allow_rate[sub[:-1]])]] = True
             k_in = inner[sub[1:-1]] & seg[1:] & seg[:-1]  # the knot's two segments in sub
             bad_plan[own[sub[1:-1]][k_in & (knot > allow_knot[sub[1:-1]])]] = True
