@@ -13,6 +13,7 @@ import math
 import os
 import re
 import sys
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -576,6 +577,96 @@ def cmd_generate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_simulate(args: argparse.Namespace) -> int:
+    """Fly every plan of a traffic in fast time under each policy; the flown losses (issue 27)."""
+    from . import progress
+    from .hub.config import HubConfig
+    from .simulation import run as sim
+    from .simulation.hub_loop import HubInTheLoop, LinkFaults
+
+    scenario = load([args.traffic])
+    delta, tau, _ = monitoring_params(args, scenario)
+    if args.spread >= 1:
+        raise UsageError(f"--spread: expected a number >= 0 and < 1, got {args.spread!r}")
+    if args.sample > args.rate:
+        raise UsageError(f"--sample: at most the follower rate ({args.rate:g} Hz), got {args.sample:g}")
+    pert = sim.Perturbations(takeoff_delay=args.takeoff_delay, wind_mps=args.wind, spread=args.spread, seed=args.seed)
+    faults = LinkFaults(loss=args.telemetry_loss, latency=args.latency, dropout=args.dropout,
+                        ignore=args.ignore_revisions, seed=args.seed)
+    try:
+        faults.check()
+    except ValueError as e:
+        name = str(e).split(":")[0]
+        flag = {"loss": "--telemetry-loss", "ignore": "--ignore-revisions"}.get(name, f"--{name}")
+        raise UsageError(f"{flag}: {str(e).split(': ', 1)[1]}") from None
+    hub_cfg = HubConfig(safety_distance=delta, tau=tau, **({"margin": args.margin} if args.margin is not None else {}))
+    plans = scenario.plans
+    ids = [p.id for p in plans]
+    filed = [p.waypoints for p in plans]
+    max_speed = np.array([p.max_speed for p in plans])
+    policies = list(sim.POLICIES) if args.policy == "all" else [args.policy]
+    out_dir = Path(args.out) if args.out else None
+    reports = []
+    interrupted = False
+    for policy in policies:
+        flown, extra = sim.policy_plans(policy, scenario, delta, tau)
+        span = max(w[-1, 3] for w in flown) - min(w[0, 3] for w in flown)
+        hub = None
+        if policy == "hub":
+            priority = [p.priority for p in plans]
+            hub = lambda fb: HubInTheLoop(filed, ids, priority, max_speed, hub_cfg, faults, start=fb.t)  # noqa: E731
+        with progress.bar(span, f"simulate {policy}", "s", delay=1.0) as bar:
+            f = sim.fly(flown, max_speed, ids, delta, filed, policy=policy, perturbations=pert, rate_hz=args.rate,
+                        sample_hz=args.sample, progress=lambda done, total: bar.set(min(done, span)), hub=hub)
+        rep = {**f.report(), **extra, "safety_distance": delta, "tau": tau}
+        reports.append(rep)
+        if not f.complete:
+            interrupted = True
+        if out_dir is not None:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            tracks = out_dir / f"tracks_{policy}.npz"
+            tmp = tracks.with_suffix(".tmp.npz")
+            np.savez_compressed(tmp, t=f.tracks.t, pos=f.tracks.pos, air=f.tracks.air, ids=np.array(ids))
+            os.replace(tmp, tracks)
+        if interrupted:
+            break  # Ctrl-C: what was flown so far is written, marked incomplete
+    doc = {"traffic": args.traffic, "complete": not interrupted, "policies": reports}
+    if out_dir is not None:
+        _write_json_atomic(out_dir / "simulate.json", doc)
+    if args.json:
+        print_json(doc)
+        return EXIT_INTERRUPTED if interrupted else EXIT_OK
+    print(f"{args.traffic}: {_n(len(plans), 'plan')}, delta {delta:g} m; perturbations {vars(pert)}")
+    print(f"{'policy':10} {'flight h':>8} {'pairs':>6} {'events':>7} {'per FH':>8} {'min m':>7} {'in loss s':>9} "
+          f"{'dev p95 m':>9} {'late p95 s':>10} {'wall s':>7} {'x real':>7}")
+    for r in reports:
+        lo = r["losses"]
+        print(f"{r['policy']:10} {lo['flight_hours']:8.2f} {lo['pairs']:6d} {lo['events']:7d} "
+              f"{(lo['per_flight_hour'] or 0):8.2f} {_fmt(lo['min_distance_m'], '7.1f')} {lo['time_in_loss_s']:9.1f} "
+              f"{_fmt(r['deviation_m']['p95'], '9.1f')} {_fmt(r['arrival_delay_s']['p95'], '10.1f')} {r['wall_s']:7.1f} "
+              f"{r['speed_vs_real_time']:7.1f}")
+        if "hub" in r:
+            h, lk = r["hub"], r["link"]
+            print(f"{'':10} hub: {h['cycles']} cycles (p50 {_fmt(h['cycle_wall_s']['p50'], '.3f')} s, max "
+                  f"{_fmt(h['cycle_wall_s']['max'], '.3f')} s), {h['revisions_issued']} revisions to "
+                  f"{h['drones_revised']} drones, {len(h['refused'])} refused; telemetry lost "
+                  f"{lk['telemetry_lost']}/{lk['telemetry_sent']}, links dropped {lk['links_dropped']}")
+    if interrupted:
+        print("interrupted: the figures are of what was flown until then (incomplete)", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return EXIT_OK
+
+
+def _fmt(v: float | None, spec: str) -> str:
+    return format(v, spec) if v is not None else format("-", spec[:-2] if spec.endswith("f") else spec)
+
+
+def _write_json_atomic(path: Path, doc: Any) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(doc, indent=1))
+    os.replace(tmp, path)
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     """Run one benchmark battery: a table (or ``--json``) on stdout; ``--plot DIR`` writes JSON + PNGs."""
     from . import bench
@@ -642,8 +733,10 @@ def cmd_track(args: argparse.Namespace) -> int:
     from .generator import DEFAULT_SPACING
     from .plans import check_flight_size
 
-    check_flight_size(plan, DEFAULT_SPACING, args.rate, tracking.SETTLE_TIME + tracking.MAX_OVERTIME)
-    t0, t1 = float(plan.waypoints[0, 3]), float(plan.waypoints[-1, 3]) + tracking.SETTLE_TIME
+    from .simulation.flights import MAX_OVERTIME, SETTLE_TIME
+
+    check_flight_size(plan, DEFAULT_SPACING, args.rate, SETTLE_TIME + MAX_OVERTIME)
+    t0, t1 = float(plan.waypoints[0, 3]), float(plan.waypoints[-1, 3]) + SETTLE_TIME
     # long inputs only: nothing is shown for a run shorter than TRACK_PROGRESS_DELAY s
     with progress.bar(t1 - t0, f"track {plan.id}: reference curve", "s", delay=TRACK_PROGRESS_DELAY) as bar:
         flying = False
@@ -1052,12 +1145,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
     p.add_argument("-o", "--out", required=True, metavar="FILE", help="scenario file to write (.yaml or .json)")
 
+    p = add("simulate", cmd_simulate, "fly a whole traffic in fast time (batch follower and PX4-like vehicles) and "
+                                      "count the flown losses of separation, per policy")
+    p.add_argument("traffic", metavar="TRAFFIC", help="scenario file (plans, params: delta, tau), e.g. from utm4d generate")
+    p.add_argument("--policy", choices=["filed", "resolved", "hub", "all"], default="all",
+                   help="filed: plans as filed; resolved: utm4d resolve's plans, before take-off; hub: the hub "
+                        "(utm4d serve's service, on a virtual clock) in the loop; all (default)")
+    p.add_argument("--delta", type=POSITIVE_M, default=None, help="safety distance, m (default: the scenario's)")
+    p.add_argument("--tau", type=POSITIVE_S, default=None, help="tau, s (default: the scenario's)")
+    p.add_argument("--cell", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--takeoff-delay", type=NONNEGATIVE, default=0.0, metavar="S",
+                   help="each drone ready U(0, S) s late (default 0)")
+    p.add_argument("--wind", type=NONNEGATIVE, default=0.0, metavar="M/S", help="mean wind with gusts (default 0)")
+    p.add_argument("--spread", type=NONNEGATIVE, default=0.0, metavar="F",
+                   help="vehicles' response parameters each x U(1-F, 1+F) (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="perturbations' and vehicles' random seed (default 0)")
+    p.add_argument("--telemetry-loss", type=NONNEGATIVE, default=0.0, metavar="F",
+                   help="hub policy: fraction of telemetry frames lost (default 0)")
+    p.add_argument("--latency", type=NONNEGATIVE, default=0.0, metavar="S",
+                   help="hub policy: one-way link latency, every message (default 0)")
+    p.add_argument("--dropout", type=NONNEGATIVE, default=0.0, metavar="F",
+                   help="hub policy: fraction of drones whose link goes down for good mid-flight (default 0)")
+    p.add_argument("--ignore-revisions", type=NONNEGATIVE, default=0.0, metavar="F",
+                   help="hub policy: fraction of non-conforming drones that ignore every revision (default 0)")
+    p.add_argument("--margin", type=NONNEGATIVE, default=None, metavar="M",
+                   help="hub policy: the hub's tracking margin, m (default: utm4d serve's)")
+    p.add_argument("--rate", type=POSITIVE, default=20.0, metavar="HZ", help="follower rate (default 20 Hz)")
+    p.add_argument("--sample", type=POSITIVE, default=2.0, metavar="HZ",
+                   help="tracks recorded at this rate, the losses' input (default 2 Hz)")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="write DIR/simulate.json and DIR/tracks_<policy>.npz (t, pos, air, ids: the true tracks)")
+    p.add_argument("--json", action="store_true", help="the report as JSON on stdout")
+
     p = add("bench", cmd_bench, "scalability benchmark (paper section 4.1)")
-    p.add_argument("--battery", choices=["uavs", "horizon", "scale", "density", "zones", "structured"], default="uavs",
+    p.add_argument("--battery", choices=["uavs", "horizon", "scale", "density", "zones", "structured", "simulate"],
+                   default="uavs",
                    help="uavs / horizon: the paper's Figs. 11-12; scale: 10^3-10^5 UAVs at the paper's density; "
                         "density: 1x, 4x, 16x that density, which resolver leaves losses of the flown paths; "
                         "zones: 10^3 UAVs x 100 and 10^4 x 1000 prohibited zones; structured: corridors, a "
-                        "delivery depot, mixed speeds (default uavs)")
+                        "delivery depot, mixed speeds; simulate: the traffic flown in fast time (default uavs)")
     p.add_argument("--repeat", "--seeds", dest="repeat", type=_positive_int, default=None,
                    help="seeds (runs) per point, median reported (default 20 uavs/horizon, 3 scale, 5 density/zones)")
     p.add_argument("--seed", type=int, default=None, help="first random seed (default 0; structured 100)")

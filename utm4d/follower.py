@@ -39,11 +39,11 @@ from typing import Protocol, runtime_checkable
 
 import bisect
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
+from . import follower_batch as batch
 from .generator import DEFAULT_SPACING, CurveTracker, ReferenceCurve, densify
 from .options import parse_number_options
 
@@ -677,9 +677,9 @@ class TrajectoryFollower(_CurveFollower):
     """
 
     name = "trajectory"
-    PRESTART_HOLD = 2.0  # s it holds the first waypoint itself before t0 without a flying start
-    BACK_OFF_SPEED = 1.0  # m/s, the flying start's move back along the first segment
-    START_WAIT = 1.0  # s held at the back-off point before the run-up
+    PRESTART_HOLD = batch.PRESTART_HOLD  # s it holds the first waypoint itself before t0 without a flying start
+    BACK_OFF_SPEED = batch.BACK_OFF_SPEED  # m/s, the flying start's move back along the first segment
+    START_WAIT = batch.START_WAIT  # s held at the back-off point before the run-up
 
     def __init__(self, waypoints, max_speed, lookahead=None, *, lead: float = 0.1, window: float = 1.2,
                  drag: float = 1.0, k_int: float = 0.3, int_limit: float = 1.5,
@@ -688,177 +688,46 @@ class TrajectoryFollower(_CurveFollower):
                  drift_window: float = 0.5, drift_limit: float = 0.5, drift_gate: float = math.inf,
                  start_acc: float = 1.5, **kw):
         super().__init__(waypoints, max_speed, lookahead, **kw)
-        self.lead = float(lead)  # s
-        self.window = float(window)  # s
-        self.drag = float(drag)  # 1/s
-        self.k_pos = float(k_pos)  # -, extra proportional gain over PX4's MPC_XY_P (fraction of it)
-        self.k_int = float(k_int)  # 1/s, integral of the position error into the position setpoint
-        self.int_limit = float(int_limit)  # m, bound of that integral
-        self.int_zone = float(int_zone)  # m, integrate only position errors smaller than this
-        self.drift_window = float(drift_window)  # s, window of the velocity-estimate drift fit (0: off)
-        self.drift_limit = float(drift_limit)  # m/s, bound of that drift's compensation
-        self._x_hist: deque = deque()
-        self._vsum = np.zeros(3)
-        self._drift = np.zeros(3)  # m/s, the last drift estimate
-        self._drift_t: float | None = None  # s, plan time of the last drift update
-        self._v_prev: np.ndarray | None = None  # ENU m/s, the velocity of the last drift update
-        self.drift_gate = float(drift_gate)  # m/s^2: reference accelerations above this pause the drift fit (inf: never)
-        self.start_acc = float(start_acc)  # m/s^2, the flying start's run-up (0: start from rest)
-        self._start = self._flying_start()
-        self.pos_gain = np.array([pos_gain[0], pos_gain[0], pos_gain[1]], dtype=float)  # 1/s
-        self.acceleration = bool(acceleration)
-        self.rate_hz = float(rate_hz)
-        self._u = np.linspace(-0.5, 0.5, max(2, int(samples)))  # window sample offsets, fraction
-        self._integral = np.zeros(3)
+        # the law itself: the batch core with this one drone (utm4d simulate flies thousands)
+        self.core = batch.TrajectoryBatch(
+            [self.curve.waypoints], self.max_speed, smooth=self.smooth, spacing=self.spacing, max_up=self.max_up, max_down=self.max_down, lead=lead, window=window,
+            drag=drag, k_int=k_int, int_limit=int_limit, pos_gain=pos_gain, acceleration=acceleration,
+            rate_hz=rate_hz, samples=samples, k_pos=k_pos, int_zone=int_zone, drift_window=drift_window,
+            drift_limit=drift_limit, drift_gate=drift_gate, start_acc=start_acc)
+        self.drag = float(self.core.drag[0])
+        for name in ("lead", "window", "k_pos", "k_int", "int_limit", "int_zone", "drift_window",
+                     "drift_limit", "drift_gate", "start_acc", "pos_gain", "acceleration", "rate_hz"):
+            setattr(self, name, getattr(self.core, name))
         self.position_setpoint: np.ndarray | None = None  # ENU m of the last call
         self.acceleration_setpoint: np.ndarray | None = None  # ENU m/s^2 of the last call
 
-    def _flying_start(self) -> tuple[np.ndarray, float, float]:
-        """(unit direction, scheduled speed m/s, run-up time s) of the first moving segment."""
-        wp = self.curve.waypoints
-        d = wp[1, :3] - wp[0, :3]
-        n = float(np.linalg.norm(d))
-        dt = float(wp[1, 3] - wp[0, 3])
-        if n < 1e-6 or dt <= 0 or self.start_acc <= 0:
-            return np.zeros(3), 0.0, 0.0
-        v = min(n / dt, self.max_speed)
-        return d / n, v, v / self.start_acc
-
-    def _raw_position(self, ts: np.ndarray) -> np.ndarray:
-        """The position to track at times ``ts`` (s), before smoothing: the plan from t0 on; before
-        t0 a flying start (``start_acc`` > 0): back off along the first segment, wait, and run up at
-        ``start_acc`` m/s^2 so as to pass the first waypoint at t0 at the scheduled speed."""
-        c = self.curve
-        ts = np.asarray(ts, dtype=float)
-        out = c.position_at_time(ts)
-        u, v, t_run = self._start
-        if v <= 0:
-            return out
-        back = 0.5 * v * t_run  # m behind the first waypoint where the run-up begins
-        t_back = back / self.BACK_OFF_SPEED  # s, the slow move back
-        tau = ts - (c.t0 - t_run)  # s into the run-up
-        x = np.where(tau >= 0, -back + 0.5 * self.start_acc * np.clip(tau, 0, t_run) ** 2, -back)
-        moving_back = ts < c.t0 - t_run - self.START_WAIT  # before that: moving back from the waypoint
-        t_mb = c.t0 - t_run - self.START_WAIT - ts
-        x = np.where(moving_back, -back * np.clip(1.0 - t_mb / t_back, 0.0, 1.0), x)
-        pre = ts < c.t0
-        return np.where(pre[..., None], c.points[0] + x[..., None] * u, out)
+    @property
+    def _drift(self) -> np.ndarray:
+        """m/s, the last estimate of the velocity estimate's drift (ENU)."""
+        return self.core.drift[0]
 
     @property
     def prestart(self) -> float:
         """s before t0 that the follower flies itself (``utm4d fly`` and ``tracking.simulate`` run it
         from t0 - prestart on): a short hold, or the flying start's back-off, wait and run-up."""
-        u, v, t_run = self._start
-        if v <= 0:
-            return self.PRESTART_HOLD
-        return 0.5 * v * t_run / self.BACK_OFF_SPEED + self.START_WAIT + t_run + 0.5 * self.window + self.lead
+        return float(self.core.prestart[0])
 
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Smoothed position (ENU m), velocity (m/s), acceleration (m/s^2) to track at time t (s)."""
-        w = self.window
-        if w <= 1e-6:
-            p = self._raw_position(np.array([t]))[0]
-            tan = self._raw_position(np.array([t + 1e-3, t - 1e-3]))
-            return p, (tan[0] - tan[1]) / 2e-3, np.zeros(3)
-        ts = t + self._u * w
-        h = 1e-3  # s, velocity of the (piecewise-smooth) raw reference just inside each window end
-        pts = self._raw_position(np.concatenate([ts, [t + w / 2 - h, t - w / 2 + h]]))
-        ends = pts[-2:]
-        pts = pts[:-2]
-        # trapezoidal mean of the position over the window
-        p = (pts[1:] + pts[:-1]).sum(axis=0) / (2.0 * (pts.shape[0] - 1))
-        v = (pts[-1] - pts[0]) / w
-        v_hi = (pts[-1] - ends[0]) / h
-        v_lo = (ends[1] - pts[0]) / h
-        return p, v, (v_hi - v_lo) / w
+        p, v, a = self.core.reference(t)
+        return p[0], v[0], a[0]
 
     def _on_new_plan(self) -> None:
-        # a revision before the flight reached its first waypoint's time (the hub revises early):
-        # the flying start onto the revised plan; later, mid-flight, none (a revised plan whose
-        # first waypoint is due later is waited for there). The integral and the drift estimate
-        # are the vehicle's and its estimator's, not the plan's: kept
-        t = self._last_time
-        started = t is not None and t >= self.curve.t0 - self.START_WAIT
-        self._start = (np.zeros(3), 0.0, 0.0) if started else self._flying_start()
-
-    def _drift_rate(self, t: float, p: np.ndarray, v: np.ndarray, dt: float, quiet: bool = True) -> np.ndarray:
-        """The velocity estimate's drift from the position estimate's rate, d = v - dp/dt (ENU m/s):
-        the slope of x = p - integral(v dt) over the last ``drift_window`` s (least squares), sign
-        flipped. PX4 tracks its velocity estimate, so adding d to the velocity feed-forward makes
-        the *position* move at the scheduled speed. Zero until a window of samples is in."""
-        if self.drift_window <= 0:
-            return np.zeros(3)
-        # a gap between calls (a link loss): start over. Measured from the previous *call*, not the
-        # last kept sample: a paused fit (drift_gate) holds its estimate through a corner
-        if self._drift_t is not None and t - self._drift_t > 0.5:
-            self._x_hist.clear()
-            self._vsum[:] = 0.0
-            self._drift = np.zeros(3)
-            self._v_prev = None
-        self._drift_t = t
-        # trapezoidal: the rectangle rule's a*dt/2 offset (0.08 m/s in a 3 m/s^2 corner at 20 Hz) was
-        # fitted as a drift toward the acceleration
-        self._vsum += (v if self._v_prev is None else 0.5 * (v + self._v_prev)) * dt
-        self._v_prev = v.copy()
-        if quiet:  # (drift_gate: not while the reference accelerates)
-            self._x_hist.append((t, p - self._vsum))
-        while self._x_hist and self._x_hist[0][0] < t - self.drift_window:
-            self._x_hist.popleft()
-        if len(self._x_hist) < 5 or self._x_hist[-1][0] - self._x_hist[0][0] < 0.5 * self.drift_window:
-            return self._drift  # too few samples: the last estimate stands
-        ts = np.array([h[0] for h in self._x_hist])
-        xs = np.array([h[1] for h in self._x_hist])
-        tc = ts - ts.mean()
-        slope = (tc @ (xs - xs.mean(axis=0))) / float(tc @ tc)
-        self._drift = _bounded(-slope, self.drift_limit)
-        return self._drift
+        if hasattr(self, "core"):
+            self.core.set_plans({0: self.curve.waypoints})
 
     def command(self, t: float, position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
         p = np.asarray(position, dtype=float)
-        t_prev = self._last_time
         self._track(t, p)
-        dt = 1.0 / self.rate_hz if t_prev is None else min(max(t - t_prev, 0.0), 0.5)
-        p_ref, v_ref, a_ref = self.reference(t + self.lead)
-        quiet = float(np.linalg.norm(a_ref)) <= self.drift_gate
-        # the vertical part clipped alone (its position setpoint keeps the path): scaling the whole
-        # vector to a saturated descent slowed the drone along its plan (PX4 SITL, 2026-12-24: a
-        # -0.5 m/s vertical drift term on a 1.5 m/s descent cut 2.4 m/s to 1.8 m/s, 4.4 m behind)
-        v_ff = v_ref + self._drift_rate(t, p, np.asarray(velocity, dtype=float), dt, quiet)
-        v_ff[2] = min(max(v_ff[2], -self.max_down), self.max_up)
-        v_ff = self._cap(v_ff)
-        e_now = self.reference(t)[0] - p  # m, the measured position against the plan now
-        if self.k_int > 0:
-            # PX4's position loop is P only, on a velocity estimate that drifts from the position's
-            # derivative by up to 0.3 m/s for seconds on SITL: it settles off the setpoint. This
-            # integral (1/s) moves the position setpoint until the *measured* position is on the plan
-            # conditional integration: only errors under ``int_zone`` m (not the catch-up from rest,
-            # which would wind it up into an overshoot)
-            n_e = float(np.linalg.norm(e_now))
-            if n_e < self.int_zone:
-                self._integral = _bounded(self._integral + self.k_int * e_now * dt, self.int_limit)
-        err = p_ref - p + self.k_pos * e_now + self._integral
-        # the velocity PX4 will demand: v_ff + gain * (p_sp - p); shorten the position part so that
-        # it stays within the vertical limits (its vertical part alone: a saturated climb or
-        # descent must not stop the horizontal correction) and max_speed (quadratic in the
-        # shortening factor)
-        e = self.pos_gain * err
-        alpha_z = 1.0
-        vz = v_ff[2] + e[2]
-        if vz > self.max_up and e[2] > 1e-9:
-            alpha_z = max(0.0, (self.max_up - v_ff[2]) / e[2])
-        elif vz < -self.max_down and e[2] < -1e-9:
-            alpha_z = max(0.0, (-self.max_down - v_ff[2]) / e[2])
-        e = e * np.array([1.0, 1.0, alpha_z])
-        alpha = 1.0
-        a2, b, c0 = float(e @ e), 2.0 * float(v_ff @ e), float(v_ff @ v_ff) - self.max_speed ** 2
-        if a2 > 1e-12 and float((v_ff + e) @ (v_ff + e)) > self.max_speed ** 2:
-            disc = b * b - 4 * a2 * c0
-            alpha = max(0.0, (-b + math.sqrt(max(disc, 0.0))) / (2 * a2)) if disc >= 0 else 0.0
-        p_sp = p + alpha * err * np.array([1.0, 1.0, alpha_z])
-        acc = a_ref + self.drag * v_ff
-        self.position_setpoint = p_sp
-        self.acceleration_setpoint = acc if self.acceleration else None
-        return v_ff
+        v_ff, p_sp, acc = self.core.command(t, p, np.asarray(velocity, dtype=float))
+        self.position_setpoint = p_sp[0]
+        self.acceleration_setpoint = acc[0] if self.acceleration else None
+        return v_ff[0]
 
 
 _CLASSES = {"carrot": CarrotFollower, "feedforward": FeedforwardFollower, "constant": ConstantSpeedFollower,

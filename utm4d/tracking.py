@@ -23,18 +23,14 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .follower import DEFAULT_FOLLOWER, FOLLOWERS, make_follower
+from .follower import DEFAULT_FOLLOWER, FOLLOWERS
 from .generator import CurveTracker, ReferenceCurve, densify
 from .plans import file_mode
+from .simulation.flights import ARRIVAL_TOLERANCE, PRESTART_HOLD, SETTLE_TIME, FlightBatch
 from .vehicle_model import VehicleModel
 
-ARRIVAL_TOLERANCE = 0.05  # m of arc length short of the final waypoint that counts as arrived
-SETTLE_TIME = 5.0  # s flown after the last waypoint time (to see the finish and the hold)
-LOG_MAX_DT = 0.1  # s, the log is at least 10 Hz whatever the follower rate
-MAX_OVERTIME = 60.0  # s, extra flight allowed past the settle time for a drone not yet arrived
 CATCH_UP_TOLERANCE = 0.05  # s, "on schedule" for the end of the start-up catch-up
 STARTUP_WINDOW = 2.0  # s, a start-up catch-up is a lateness that begins this soon after t0
-PRESTART_HOLD = 4.0  # s the simulated drone holds the first waypoint before t0 (as utm4d fly)
 
 
 @dataclass
@@ -63,80 +59,34 @@ def simulate(waypoints: np.ndarray, max_speed: float, follower: str = DEFAULT_FO
              noise_m: float = 0.0, vehicle: str = "px4", seed: int = 0, settle: float = SETTLE_TIME,
              swap: tuple[float, np.ndarray] | None = None, params: Any = None,
              on_step: Any = None, hold: float = PRESTART_HOLD, **follower_kw: Any) -> FlightLog:
-    """Fly ``waypoints`` (n, 4) ENU m / s offline from rest at the first waypoint.
+    """Fly ``waypoints`` (n, 4) ENU m / s offline from rest at the first waypoint: the fast-time
+    flight core (:class:`utm4d.simulation.flights.FlightBatch`) with this one drone.
 
-    The follower runs every 1/rate_hz s on the vehicle's *measured* state (GNSS noise included);
-    the log keeps the true state. ``vehicle``: "px4" (the PX4-calibrated model) or "ideal" (the
-    velocity follows the command instantly). ``swap``: (time s, new waypoints) to exercise a
-    mid-flight plan revision. ``params``: a ``vehicle_model.PX4Params`` (default: PX4's defaults).
-    ``on_step``: called with the plan time (s) at every follower step (progress; must be cheap).
-    ``hold`` (s): before t0 the drone holds the first waypoint under an offboard position setpoint,
-    as ``utm4d fly`` does after its arrival there (PX4 wanders while holding; 0: start exactly on
-    it); a follower with a ``prestart`` then flies the last of it itself.
+    The follower runs every 1/rate_hz s, on the plan clock's grid, on the vehicle's *measured*
+    state (GNSS noise included); the log keeps the true state. ``vehicle``: "px4" (the
+    PX4-calibrated model) or "ideal" (the velocity follows the command instantly). ``swap``: (time
+    s, new waypoints) to exercise a mid-flight plan revision. ``params``: a
+    ``vehicle_model.PX4Params`` (default: PX4's defaults). ``on_step``: called with the plan time
+    (s) at every follower step from t0 on (progress; must be cheap). ``hold`` (s): before its
+    follower starts the drone holds the first waypoint under an offboard position setpoint, as
+    ``utm4d fly`` does after its arrival there (PX4 wanders while holding; 0: start exactly on it);
+    a follower with a ``prestart`` then flies the last of it itself.
     """
-    if vehicle not in ("px4", "ideal"):
-        raise ValueError(f"unknown vehicle {vehicle!r} (px4 or ideal)")
-    if rate_hz <= 0:
-        raise ValueError("rate_hz must be positive")
     wp = np.asarray(waypoints, dtype=float)
-    kw = dict(follower_kw)
-    kw.setdefault("rate_hz", rate_hz)  # make_follower drops it for followers without
-    f = make_follower(follower, wp, max_speed, lookahead, **kw)
-    model = VehicleModel(params, position=tuple(wp[0, :3]), wind_mps=wind_mps, noise_m=noise_m, seed=seed,
-                         ideal=(vehicle == "ideal"))
-    t0, t1 = float(wp[0, 3]), float(wp[-1, 3]) + settle
-    period = 1.0 / rate_hz
-    prestart = float(getattr(f, "prestart", 0.0))  # s the follower holds the first waypoint before t0
-    if hold > 0:  # as utm4d fly does: an offboard position hold on the first waypoint before t0
-        model.advance(hold, position_sp=wp[0, :3], offboard=True, dt=period)
-    if prestart > 0:  # as utm4d fly does: the follower from t0 - prestart on, the log from t0 on
-        t = t0 - prestart
-        for _ in range(int(round(prestart / period))):
-            v_pre = np.asarray(f.command(t, model.measured_position(), model.measured_velocity()), float)
-            model.step(period, velocity_sp=v_pre, position_sp=getattr(f, "position_setpoint", None),
-                       acceleration_sp=getattr(f, "acceleration_setpoint", None), offboard=True)
-            t += period
-    clock0 = model.time  # s of model time at t0
-    sub = max(1, int(math.ceil(period / LOG_MAX_DT - 1e-9)))
-    h = period / sub
-    n_steps = int(math.ceil((t1 - t0) / period - 1e-9))
-    n_extra = int(math.ceil(MAX_OVERTIME / period))  # a late drone gets up to MAX_OVERTIME s more
-    n = (n_steps + n_extra) * sub + 1
-    t_log = np.empty(n)
-    pos = np.empty((n, 3))
-    vel = np.empty((n, 3))
-    cmd = np.empty((n, 3))
-    t = t0
-    k = 0
+    fb = FlightBatch([wp], [max_speed], follower=follower, lookahead=lookahead, rate_hz=rate_hz, params=params,
+                     wind_mps=wind_mps, noise_m=noise_m, seed=seed, vehicle=vehicle, hold=hold, settle=settle,
+                     log=True, **follower_kw)
     swapped = swap is None
-    v_cmd = np.zeros(3)
-    truth = CurveTracker(f.curve, window=1.5)  # along-track progress of the true position
-    truth.anchor(model.position, 0.0, min(f.curve.length, 4.5))
-    s_done = f.curve.length - ARRIVAL_TOLERANCE
-    for step in range(n_steps + n_extra):
-        if step >= n_steps and truth.s >= s_done:  # overtime only until the drone has arrived
-            break
-        if not swapped and t >= swap[0] - 1e-9:
-            f.set_plan(swap[1])
+    while not fb.finished:
+        main = fb.k >= fb.k_main[0]
+        if not swapped and main and fb.t >= swap[0] - 1e-9:
+            fb.revise({0: swap[1]})
             swapped = True
-            truth = CurveTracker(f.curve, window=1.5)
-            truth.anchor(model.position, 0.0, f.curve.length)
-            s_done = f.curve.length - ARRIVAL_TOLERANCE
-        v_cmd = np.asarray(f.command(t, model.measured_position(), model.measured_velocity()), float)
-        p_sp = getattr(f, "position_setpoint", None)  # a trajectory setpoint's position and
-        a_sp = getattr(f, "acceleration_setpoint", None)  # acceleration, as utm4d fly sends them
-        for _ in range(sub):
-            t_log[k], pos[k], vel[k], cmd[k] = t, model.position, model.velocity, v_cmd
-            k += 1
-            model.step(h, velocity_sp=v_cmd, position_sp=p_sp, acceleration_sp=a_sp, offboard=True)
-            t = t0 + model.time - clock0
-        truth.update(model.position)
-        if on_step is not None:
-            on_step(t)
-    t_log[k], pos[k], vel[k], cmd[k] = t, model.position, model.velocity, v_cmd
-    k += 1
-    t_log, pos, vel, cmd = t_log[:k], pos[:k], vel[:k], cmd[:k]
-    meta = {"follower": follower, "lookahead": f.lookahead, "rate_hz": rate_hz, "wind_mps": wind_mps,
+        fb.tick()
+        if on_step is not None and main:
+            on_step(fb.t)
+    t_log, pos, vel, cmd = fb.logs[0].arrays()
+    meta = {"follower": follower, "lookahead": fb.lookahead, "rate_hz": rate_hz, "wind_mps": wind_mps,
             "noise_m": noise_m, "vehicle": vehicle, "seed": seed, "max_speed": max_speed}
     return FlightLog(t_log, pos, vel, cmd, meta)
 

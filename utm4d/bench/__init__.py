@@ -11,6 +11,8 @@ Batteries (random straight-line scenarios from :mod:`utm4d.scenarios`, structure
   10^4 x 1000): zone detection beside pair detection, resolution with and without zones.
 - :mod:`.structured` - ``structured``: corridors, a delivery depot and mixed speeds
   (:mod:`utm4d.structured`), the default resolution's losses left, delays, time and peak memory.
+- :mod:`.simulate` - ``simulate``: the whole traffic flown in fast time (issue 27), its speed-up
+  over real time, peak memory and flown losses per flight hour.
 
 Every figure is a median over seeds ``seed, seed + 1, ...``; all raw samples are kept. Slow baselines
 (exhaustive search, time shift) run in a child process with a wall-clock budget and are reported as
@@ -26,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from ..scenarios import ScenarioSpec, random_traffic
-from . import density, scale, small, structured, zones
+from . import density, scale, simulate, small, structured, zones
 from .common import (
     BATTERIES,
     ERROR,
@@ -55,7 +57,7 @@ __all__ = [
 ]
 
 _MODULES = {"uavs": small, "horizon": small, "scale": scale, "density": density, "zones": zones,
-            "structured": structured}
+            "structured": structured, "simulate": simulate}
 
 
 def _warm_up(cfg: BatteryConfig) -> None:
@@ -82,7 +84,7 @@ def run_battery(cfg: BatteryConfig, progress_bar: bool | None = None) -> dict[st
         points, extra = _MODULES[cfg.battery].run(cfg, bar)
     params = asdict(cfg)
     params.pop("points")
-    if cfg.battery != "structured":  # the structured generators set their own speeds (utm4d.structured)
+    if cfg.battery not in ("structured", "simulate"):  # their generators set their own speeds
         params.update(speed=10.0, max_speed=20.0, cell_m=[cfg.cell] * 3)
     params.update(timing="time.perf_counter, median over seeds")
     return {

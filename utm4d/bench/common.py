@@ -30,7 +30,7 @@ from ..scenarios import (
 
 OK, EXCEEDED, SKIPPED, ERROR = "ok", "exceeded_budget", "skipped", "error"
 UNRESOLVED = "unresolved"  # finished but conflicts are left: never reached conflict-free
-BATTERIES = ("uavs", "horizon", "scale", "density", "zones", "structured")
+BATTERIES = ("uavs", "horizon", "scale", "density", "zones", "structured", "simulate")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -76,6 +76,8 @@ DENSITY_METHODS = ["waypoint", "timeshift", "alternating", "continuous"]
 STRUCTURED_POINTS = (("corridor", 100), ("corridor", 400), ("depot", 50), ("depot", 200),
                      ("mixed", 500), ("mixed", 2000))
 STRUCTURED_QUICK = (("corridor", 40), ("depot", 15), ("mixed", 200))
+SIMULATE_N = (500, 2000, 10_000)
+SIMULATE_HORIZON = 300.0  # s of traffic (issue 27: 2 000 drones, 300 s)
 STRUCTURED_SEED = 100  # the structured generators were developed on seeds 0-3: report on others
 
 
@@ -150,9 +152,16 @@ def make_config(
         points = [dict(kind=k, n_uavs=n) for k, n in (STRUCTURED_QUICK if quick else STRUCTURED_POINTS)]
         rep = 1 if quick else 3
         ts_budget, ex_budget = 10.0, 10.0
+    elif battery == "simulate":  # issue 27: fast-time flight of the whole traffic (bench.simulate)
+        ns = (100, 300) if quick else SIMULATE_N
+        if max_uavs is not None:
+            ns = [n for n in ns if n <= max_uavs]
+        points = [dict(n_uavs=n, width=width_for_density(n, SCALE_DENSITY), horizon=SIMULATE_HORIZON) for n in ns]
+        rep = 1
+        ts_budget, ex_budget = 10.0, 10.0
     else:
         raise ValueError(f"unknown battery {battery!r}")
-    if battery not in ("scale", "density", "zones") and max_uavs is not None:
+    if battery not in ("scale", "density", "zones", "simulate") and max_uavs is not None:
         points = [p for p in points if p["n_uavs"] <= max_uavs]
     if repeat is not None:
         if repeat < 1:

@@ -16,7 +16,7 @@ from pydantic import BaseModel
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from .. import messages as m
-from ..plans import PlanError
+from . import protocol
 from .service import Hub
 
 log = logging.getLogger("utm4d.hub")
@@ -83,44 +83,15 @@ async def drone_link(hub: Hub, ws: WebSocket) -> None:
             await ws.send_text(m.dump(e.to_error()))
             await ws.close(code=1008)
             return
-        reason = hub.authenticate(msg, peer)
-        plan = granted = None
-        if reason is None:
-            try:
-                plan = msg.plan.to_plan(msg.id)
-            except PlanError as e:
-                reason = f"bad plan: {e}"
-            else:
-                admitted = hub.admit(msg, plan)
-                if isinstance(admitted, str):
-                    reason = admitted
-                else:
-                    granted = admitted
-            if reason is not None:
-                log.warning("drone link %s: register as %s rejected: %s", peer, msg.id, reason)
-        if reason is not None or plan is None or granted is None:
-            await ws.send_text(m.dump(m.Rejected(reason=reason or "rejected")))
+        reply, d = await protocol.register(hub, msg, conn)
+        if isinstance(reply, m.Rejected) or d is None:
+            await ws.send_text(m.dump(reply))
             await ws.close(code=1008)
             return
-        conn.drone_id = msg.id
-        d = hub.register(msg, plan, conn, granted)
-        # write-ahead: an accepted plan is in the journal (unless the journal is failing: then the
-        # drone is accepted all the same, counted and shown on /health; see docs/reliability.md);
-        # a cluster gateway answers only once the shared state holds it, else asks for a retry
-        if not await hub.confirm_registration(d):
+        if reply is None:  # not recorded yet where the monitoring sees it: the drone retries
             await ws.close(code=1013)  # try again later: the drone's client reconnects with back-off
             return
-        await ws.send_text(
-            m.dump(
-                m.Accepted(
-                    id=d.id, revision=msg.revision, safety_distance=hub.config.safety_distance,
-                    tau=hub.config.tau, telemetry_period=hub.config.telemetry_period, hub_time=time.time(),
-                    priority=d.priority, max_speed=d.max_speed,
-                    overridden=[m.Override(**{k: o[k] for k in ("field", "declared", "applied", "why")})
-                                for o in d.overridden],
-                )
-            )
-        )
+        await ws.send_text(m.dump(reply))
         async with asyncio.TaskGroup() as tg:
             sender = tg.create_task(conn.sender(), name=f"utm4d-send-{d.id}")
             closer = tg.create_task(conn.closed.wait(), name=f"utm4d-close-{d.id}")
@@ -181,26 +152,5 @@ async def _receive_loop(hub: Hub, conn: Connection, drone_id: str) -> None:
             log.warning("drone link %s (%s): %s: %s", conn.peer, drone_id, e.code, e)
             conn.send(e.to_error())
             continue
-        if isinstance(msg, m.Telemetry):
-            if msg.id is not None and msg.id != drone_id:
-                hub.bad_messages += 1
-                log.warning("drone link %s (%s): telemetry for %r refused", conn.peer, drone_id, msg.id)
-                conn.send(m.Error(code="forbidden", message="telemetry only for the registered drone", ref="telemetry"))
-                continue
-            err = hub.telemetry(d, msg)
-            if err is not None:
-                hub.bad_messages += 1
-                log.warning("drone link %s (%s): telemetry refused: %s", conn.peer, drone_id, err.message)
-                conn.send(err)
-        elif isinstance(msg, m.Ack):
-            err = hub.ack(d, msg)
-            if err is not None:
-                hub.bad_messages += 1
-                log.warning("drone link %s (%s): %s", conn.peer, drone_id, err.message)
-                conn.send(err)
-        elif isinstance(msg, m.Register):
-            hub.bad_messages += 1
-            log.warning("drone link %s (%s): register on a registered link refused", conn.peer, drone_id)
-            conn.send(m.Error(code="state", message="already registered on this link", ref="register"))
-        elif isinstance(msg, m.Error):
-            log.warning("drone link %s (%s): drone reports %s: %s", conn.peer, drone_id, msg.code, msg.message)
+        if not protocol.receive(hub, conn, drone_id, msg):
+            return

@@ -26,6 +26,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from .. import messages as m
+from ..clock import WALL, Clock
 from ..monitoring import cell_size
 from ..plans import Origin, Plan, PlanError, position_at, validate_waypoints
 from .auth import Authority, Grant, TokenStore, grant
@@ -46,13 +47,14 @@ class Hub:
     """The hub's state and monitoring loop. ``async with hub.running():`` owns the loop and journal."""
 
     def __init__(self, config: HubConfig, tokens: TokenStore, journal: Journal | None = None,
-                 zones: HubZones | None = None):
+                 zones: HubZones | None = None, clock: Clock = WALL):
         self.config = config
+        self.clock = clock  # every time the hub stamps, compares or waits on (utm4d.clock)
         self.zones = zones if zones is not None else HubZones()  # UAS geographical zones (hub.zones)
         self.in_zone: dict[str, list[str]] = {}  # drone -> active prohibited zones it was last reported in
         self.tokens = tokens
         self.journal = journal
-        self.t_ref = time.time()  # UNIX s; hub seconds are relative to this
+        self.t_ref = self.clock.time()  # UNIX s; hub seconds are relative to this
         self.origin: Origin | None = None
         self.drones: dict[str, Drone] = {}
         self.conflicts = ConflictBook(config.conflicts_kept)
@@ -107,11 +109,11 @@ class Hub:
 
     async def _monitor_loop(self) -> None:
         """A cycle every tau on a fixed schedule; one late or overrunning is counted and logged."""
-        loop = asyncio.get_running_loop()
+        clock = self.clock
         tau = self.config.tau
-        due = loop.time()
+        due = clock.monotonic()
         while True:
-            start, start_unix = loop.time(), time.time()
+            start, start_unix = clock.monotonic(), clock.time()
             lag = start - due
             self.cycle_lag.append(lag, start_unix)
             res = None
@@ -121,7 +123,7 @@ class Hub:
                 raise
             except Exception:  # a bug in one cycle must not stop monitoring
                 log.exception("monitoring cycle failed")
-            end = loop.time()
+            end = clock.monotonic()
             self.cycle_wall.append(end - start, start_unix)
             self.recent_cycles.append({
                 "time": start_unix, "lag_s": lag, "wall_s": end - start,
@@ -139,7 +141,7 @@ class Hub:
                 log.warning("monitoring cycle late: %s (tau %g s)", self.last_cycle["late"], tau)
             if end > due:
                 due = end  # re-phase: never a burst of catch-up cycles
-            await asyncio.sleep(max(due - loop.time(), 0.0))
+            await clock.sleep(max(due - clock.monotonic(), 0.0))
 
     def restore(self, state: dict[str, Any]) -> None:
         """Reload drones, plans, revision numbers, last telemetry and conflicts from the journal.
@@ -152,7 +154,7 @@ class Hub:
             return
         if self.origin is None and state["origin"] is not None:
             self.origin = Origin(**state["origin"])
-        now = time.time()
+        now = self.clock.time()
         for drone_id, r in state["drones"].items():
             p = r["plan"]
             reg = (r.get("registration") or {}).get("reason") or {}
@@ -199,7 +201,7 @@ class Hub:
 
     def _event(self, kind: str, d: Drone, **detail: Any) -> None:
         """A drone status change: kept for /traffic and /conflicts, journalled and logged."""
-        ev = {"time": time.time(), "drone": d.id, "kind": kind, **detail}
+        ev = {"time": self.clock.time(), "drone": d.id, "kind": kind, **detail}
         self.events.append(ev)
         if self.journal is not None:
             self.journal.record_event(ev["time"], d.id, kind, detail or None)
@@ -229,7 +231,7 @@ class Hub:
                  "cycle_start_lag_s": self.cycle_lag, "telemetry_latency_s": self.telemetry_latency}
         pct = await asyncio.to_thread(lambda: {k: percentiles(r.values(since)) for k, r in rings.items()})
         return {
-            "time": time.time(),
+            "time": self.clock.time(),
             "drones": len(self.drones),
             "connected": sum(d.conn is not None for d in self.drones.values()),
             "lost": sorted(d.id for d in self.drones.values() if d.lost),
@@ -253,7 +255,7 @@ class Hub:
 
     def now(self) -> float:
         """Hub seconds."""
-        return time.time() - self.t_ref
+        return self.clock.time() - self.t_ref
 
     def _to_hub(self, d: Drone, wp: np.ndarray) -> np.ndarray:
         out = np.empty_like(wp)
@@ -281,7 +283,7 @@ class Hub:
     def admit(self, msg: m.Register, plan: Plan) -> Grant | str:
         """The rank the authority grants this plan (:func:`utm4d.hub.auth.grant`), or why it is refused
         (plan already over or absurdly far ahead, too fast for the authority or for ``--cell``)."""
-        now = time.time()
+        now = self.clock.time()
         start, end = msg.epoch + float(plan.waypoints[0, 3]), msg.epoch + float(plan.waypoints[-1, 3])
         if end < now - self.config.lost_after:
             return f"bad plan: waypoints[-1].t: plan ended {now - end:.0f} s ago"
@@ -330,7 +332,7 @@ class Hub:
     def register(self, msg: m.Register, plan: Plan, conn: Any, granted: Grant) -> Drone:
         """Adopt the drone's plan (the one it flies) at the granted rank. Revision numbers stay
         monotonic across reconnects."""
-        now_unix = time.time()
+        now_unix = self.clock.time()
         old = self.drones.get(msg.id)
         if self.origin is None and plan.origin is not None:
             self.origin = plan.origin
@@ -367,7 +369,7 @@ class Hub:
             self.journal.record_plan(
                 d.id, msg.revision, d.epoch, d.priority, d.max_speed, d.waypoints.tolist(),
                 d.origin.model_dump() if d.origin else None, "register",
-                {"declared": d.declared, "overridden": d.overridden},
+                {"declared": d.declared, "overridden": d.overridden}, recorded=now_unix,
             )
         return d
 
@@ -392,12 +394,12 @@ class Hub:
         d = self.drones.get(conn.drone_id or "")
         if d is not None and d.conn is conn:
             d.conn = None
-            d.left_at = time.time()
+            d.left_at = self.clock.time()
             log.info("drone %s disconnected (%s)", d.id, conn.peer)
 
     def telemetry(self, d: Drone, msg: m.Telemetry) -> m.Error | None:
         """Take a sample; an :class:`m.Error` (sample dropped, state untouched) if it is not credible."""
-        now_unix = time.time()
+        now_unix = self.clock.time()
         if abs(msg.time - now_unix) > self.config.max_clock_skew:
             return m.Error(code="schema", message=f"time: {msg.time - now_unix:+.1f} s from the hub clock "
                            f"(max {self.config.max_clock_skew:g} s)", ref="telemetry")
@@ -431,7 +433,7 @@ class Hub:
             return m.Error(code="state", message=f"no revision {msg.revision} was sent to {d.id}", ref="ack")
         if rec.acked_at is not None:
             return m.Error(code="state", message=f"revision {msg.revision} already acked (replayed ack)", ref="ack")
-        rec.acked_at = time.time()
+        rec.acked_at = self.clock.time()
         rec.accepted = msg.accepted
         log.info(
             "drone %s %s revision %d%s", d.id, "acked" if msg.accepted else "refused", msg.revision,
@@ -719,7 +721,7 @@ class Hub:
             conflicts=refs, safety_distance=self.config.safety_distance, margin=self.config.margin,
             detected_at=res.now + self.t_ref,
         )
-        msg = m.PlanRevision(id=d.id, revision=revision, waypoints=wp.tolist(), reason=reason, issued_at=time.time())
+        msg = m.PlanRevision(id=d.id, revision=revision, waypoints=wp.tolist(), reason=reason, issued_at=self.clock.time())
         d.replaced = d.hub_waypoints
         d.revision, d.waypoints, d.hub_waypoints = revision, wp, wp_hub
         d.reason = reason.model_dump()
@@ -771,7 +773,7 @@ class Hub:
                 }
             )
         return {
-            "time": time.time(),
+            "time": self.clock.time(),
             "origin": self.origin.model_dump() if self.origin else None,
             "safety_distance": self.config.safety_distance,
             "tau": self.config.tau,

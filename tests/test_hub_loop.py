@@ -1,0 +1,152 @@
+"""The hub in the loop, in fast time (issue 27, items 1 and 3): the hub's own service on a virtual
+clock, drones linked by the protocol's messages over an in-memory link (utm4d.simulation.hub_loop)."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from utm4d.clock import VirtualClock
+from utm4d.hub.config import HubConfig
+from utm4d.simulation.hub_loop import EPOCH, HubInTheLoop, LinkFaults
+from utm4d.simulation.run import Perturbations, fly
+
+DELTA, TAU = 10.0, 2.0
+
+
+def crossing(n_pairs: int = 1, half: float = 250.0) -> tuple[list[np.ndarray], list[str], list[int], np.ndarray]:
+    """Pairs of drones crossing at right angles at the same point and instant (10 m/s, 30 m up,
+    legs of 2 ``half`` m), each pair 400 m from the next: a loss of separation for every pair if
+    flown as filed."""
+    plans, ids, prio = [], [], []
+    for k in range(n_pairs):
+        x0 = 400.0 * k
+        plans.append(np.array([[x0 - half, 0, 30, 0], [x0 + half, 0, 30, half / 5]], dtype=float))
+        plans.append(np.array([[x0, -half, 30, 0], [x0, half, 30, half / 5]], dtype=float))
+        ids += [f"a{k}", f"b{k}"]
+        prio += [1, 0]  # b gives way
+    return plans, ids, prio, np.full(len(plans), 15.0)
+
+
+def fly_hub(plans, ids, prio, vmax, faults=LinkFaults(), pert=Perturbations(), **cfg):
+    holder: list[HubInTheLoop] = []
+
+    def make(fb) -> HubInTheLoop:
+        holder.append(HubInTheLoop(plans, ids, prio, vmax, HubConfig(safety_distance=DELTA, tau=TAU, **cfg), faults,
+                                   start=fb.t))
+        return holder[0]
+
+    f = fly(plans, vmax, ids, DELTA, policy="hub", perturbations=pert, hub=make)
+    return f, holder[0]
+
+
+def test_virtual_clock_moves_only_when_told_and_wakes_sleepers_in_order():
+    clock = VirtualClock(100.0)
+    woke: list[tuple[str, float]] = []
+
+    async def sleeper(name: str, s: float) -> None:
+        await clock.sleep(s)
+        woke.append((name, clock.time()))
+
+    async def main() -> None:
+        tasks = [asyncio.create_task(sleeper("late", 5.0)), asyncio.create_task(sleeper("early", 2.0))]
+        await asyncio.sleep(0)
+        assert clock.next_wakeup() == 102.0
+        clock.advance(1.0)
+        await asyncio.sleep(0)
+        assert woke == []  # 1 s of virtual time wakes nobody, however long the machine takes
+        clock.set(110.0)
+        await asyncio.gather(*tasks)
+
+    asyncio.run(main())
+    assert woke == [("early", 110.0), ("late", 110.0)]
+    with pytest.raises(ValueError):
+        clock.set(50.0)
+
+
+def test_hub_in_the_loop_revises_the_lower_priority_drone_and_keeps_the_flown_distance():
+    plans, ids, prio, vmax = crossing()
+    filed = fly(plans, vmax, ids, DELTA, policy="filed")
+    assert filed.losses.pairs == 1 and float(filed.losses.distance.min()) < 2.0  # they collide as filed
+    f, loop = fly_hub(plans, ids, prio, vmax)
+    rep = f.report()
+    hub = loop.hub
+    assert f.losses.pairs == 0, rep["losses"]
+    assert hub.drones["b0"].revision >= 1 and hub.drones["a0"].revision == 0  # priority from the authority
+    assert all(r.acked_at is not None and r.accepted for r in hub.drones["b0"].history)  # applied, then acked
+    assert loop.revision[1] == hub.drones["b0"].revision  # the drone flies the hub's latest revision
+    assert rep["hub"]["revisions_issued"] == hub.drones["b0"].revision
+    assert rep["hub"]["cycles"] >= 25 and rep["link"]["telemetry_lost"] == 0
+    # the hub's times are the virtual clock's: its samples are stamped in simulated seconds
+    assert hub.t_ref == pytest.approx(EPOCH + f.tracks.t[0])
+    assert hub.drones["a0"].sample.time + hub.t_ref == pytest.approx(EPOCH + f.tracks.t[-1], abs=5.0)
+    assert rep["drones_finished"] == 2 and rep["complete"]
+
+
+def test_hub_in_the_loop_is_deterministic():
+    plans, ids, prio, vmax = crossing(2)
+    pert = Perturbations(takeoff_delay=5.0, wind_mps=3.0, spread=0.2, seed=4)
+    runs = [fly_hub(plans, ids, prio, vmax, pert=pert, faults=LinkFaults(loss=0.2, latency=0.3, seed=1))[0]
+            for _ in range(2)]
+    np.testing.assert_array_equal(runs[0].tracks.pos, runs[1].tracks.pos)
+    assert runs[0].report()["hub"]["revisions_issued"] == runs[1].report()["hub"]["revisions_issued"]
+
+
+def test_a_drone_that_ignores_revisions_is_not_separated_and_is_counted():
+    plans, ids, prio, vmax = crossing()
+    f, loop = fly_hub(plans, ids, prio, vmax, faults=LinkFaults(ignore=1.0))
+    rep = f.report()
+    assert f.losses.pairs == 1  # both ignore: the hub's revisions change nothing
+    assert rep["link"]["drones_ignoring_revisions"] == 2 and rep["link"]["revisions_ignored"] >= 1
+    assert rep["link"]["acks_sent"] == 0
+    assert all(r.acked_at is None for r in loop.hub.drones["b0"].history)
+
+
+def test_without_telemetry_the_hub_does_not_revise_a_drone_it_cannot_see_move():
+    """All telemetry lost: the drones are lost to the hub once their plans start (silent past
+    lost_after), and a lost drone is never revised: a crossing 100 s into the plans (beyond the
+    horizon while the hub still trusts them) is flown. With telemetry the hub resolves it."""
+    plans, ids, prio, vmax = crossing(half=1000.0)
+    f, loop = fly_hub(plans, ids, prio, vmax, faults=LinkFaults(loss=1.0))
+    rep = f.report()
+    assert rep["link"]["telemetry_received"] == 0 and rep["link"]["telemetry_lost"] == rep["link"]["telemetry_sent"] > 0
+    assert {e["drone"] for e in loop.hub.events if e["kind"] == "lost"} == {"a0", "b0"}
+    assert rep["hub"]["revisions_issued"] == 0 and f.losses.pairs == 1
+    seen, _ = fly_hub(plans, ids, prio, vmax)
+    assert seen.losses.pairs == 0 and seen.report()["hub"]["revisions_issued"] >= 1
+
+
+def test_a_crossing_known_at_registration_is_resolved_before_take_off():
+    """Registered 46 s before their plans start (hold and flying start), two drones whose crossing
+    is 25 s in: the hub revises the lower-priority plan before it flies, telemetry or not."""
+    plans, ids, prio, vmax = crossing()
+    f, loop = fly_hub(plans, ids, prio, vmax, faults=LinkFaults(loss=1.0))
+    first = loop.hub.drones["b0"].history[0]
+    assert first.issued_at < EPOCH + plans[1][0, 3]  # before its plan started
+    assert f.losses.pairs == 0
+
+
+def test_latency_delays_the_acks_by_the_round_trip():
+    plans, ids, prio, vmax = crossing()
+    f, loop = fly_hub(plans, ids, prio, vmax, faults=LinkFaults(latency=0.5))
+    rec = loop.hub.drones["b0"].history[0]
+    assert rec.acked_at - rec.issued_at == pytest.approx(1.0, abs=0.06)  # 0.5 s out, 0.5 s back (one tick)
+    assert f.losses.pairs == 0
+
+
+def test_a_plan_the_authority_refuses_is_not_flown():
+    plans, ids, prio, vmax = crossing()
+    plans[1] = plans[1].copy()
+    plans[1][1, 3] = 20.0  # 25 m/s: over its max_speed of 15 m/s
+    f, loop = fly_hub(plans, ids, prio, vmax)
+    rep = f.report()
+    assert "b0" in rep["hub"]["refused"] and "max_speed" in rep["hub"]["refused"]["b0"]
+    assert not f.tracks.air[:, 1].any() and rep["drones_finished"] == 1
+
+
+def test_bad_link_faults_are_refused():
+    for bad in (LinkFaults(loss=1.5), LinkFaults(latency=-1), LinkFaults(ignore=float("nan"))):
+        with pytest.raises(ValueError):
+            bad.check()

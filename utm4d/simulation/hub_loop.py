@@ -1,0 +1,258 @@
+"""The hub in the loop, in fast time (issue 27, item 3): the ``hub`` policy of ``utm4d simulate``.
+
+The :class:`~utm4d.hub.service.Hub` that ``utm4d serve`` runs (its monitoring cycle,
+deconfliction, revisions, acks and clearance, the authority's ranks) on a
+:class:`~utm4d.clock.VirtualClock`, and every drone of the :class:`~.flights.FlightBatch` linked
+to it by the protocol's own messages (:mod:`utm4d.messages`: register, accepted / rejected,
+telemetry, plan_revision, ack) over an in-memory link that hands them to the same handlers as
+the WebSocket (:mod:`utm4d.hub.protocol`). The simulation moves the clock; the hub runs one cycle
+every tau of it (what its monitoring loop does on the wall clock), so no sleep decides anything.
+
+A drone registers (with the plan as filed) when it appears at its first waypoint, takes off only
+once accepted (a refused plan is not flown), streams telemetry every ``telemetry_period`` s while
+in the air (its measured position and velocity, the revision it flies, how late it is), applies
+each revision it receives and acks it, and closes its link once done. Link faults, each off by
+default and seeded (:class:`LinkFaults`): telemetry frames lost, a one-way latency, drones whose
+link goes down for good mid-flight, and drones that ignore revisions (neither apply nor ack them).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+from .. import messages as m
+from ..clock import VirtualClock
+from ..hub import protocol
+from ..hub.auth import TokenStore
+from ..hub.config import HubConfig
+from ..hub.service import Hub
+from .flights import DONE, WAITING, FlightBatch
+
+EPOCH = 1.8e9  # UNIX s of the plan clock's t = 0 in a simulation (any fixed value: runs repeat exactly)
+TOKEN = "simulated-drone-token"
+
+
+@dataclass(frozen=True)
+class LinkFaults:
+    """What the link does to the protocol, each off by default: ``loss`` the fraction of telemetry
+    frames lost (each independently), ``latency`` s one way (every message, both ways),
+    ``dropout`` the fraction of drones whose link goes down for good at a uniformly drawn time in
+    their flight, ``ignore`` the fraction of non-conforming drones that ignore every revision
+    (never apply nor ack one); ``seed``."""
+
+    loss: float = 0.0
+    latency: float = 0.0
+    dropout: float = 0.0
+    ignore: float = 0.0
+    seed: int = 0
+
+    def check(self) -> None:
+        for name in ("loss", "dropout", "ignore"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 <= v <= 1):
+                raise ValueError(f"{name}: must be a fraction in [0, 1] (got {v!r})")
+        if not (math.isfinite(self.latency) and 0 <= self.latency <= 10):
+            raise ValueError(f"latency: must be a number of s in [0, 10] (got {self.latency!r})")
+
+
+class MemoryConnection:
+    """One drone's link, in memory: what the hub sends is queued for the drone (delivered
+    ``latency`` s later by the simulation)."""
+
+    def __init__(self, index: int, peer: str, wire: collections.deque):
+        self.index = index
+        self.peer = peer
+        self.drone_id: str | None = None
+        self.closed = asyncio.Event()
+        self._wire = wire  # (sent at UNIX s, drone, message), shared by every connection: FIFO
+        self.clock: VirtualClock | None = None
+
+    def send(self, msg: Any) -> bool:
+        if self.closed.is_set():
+            return False
+        self._wire.append((self.clock.time(), self.index, msg))
+        return True
+
+
+class HubInTheLoop:
+    """The hub and the drones' side of the protocol for one :class:`FlightBatch`, stepped with it.
+
+    ``plans`` (filed, plan clock s), ``ids``, ``priority`` (the authority's ranks: the drones
+    declare none), ``max_speed`` (m/s), ``config`` the hub's, ``faults``; ``start`` (plan clock s)
+    the first tick of the flights, when the hub starts."""
+
+    def __init__(self, plans: Sequence[np.ndarray], ids: Sequence[str], priority: Sequence[int],
+                 max_speed: Sequence[float], config: HubConfig, faults: LinkFaults = LinkFaults(), *,
+                 start: float):
+        faults.check()
+        self.n = len(plans)
+        self.ids = list(ids)
+        self.plans = [np.asarray(w, dtype=float) for w in plans]
+        self.config = config
+        self.faults = faults
+        self.clock = VirtualClock(EPOCH + float(start))  # the hub starts at the simulation's first tick
+        tokens = {i: {"token": TOKEN, "priority": int(p), "max_speed": float(v)}
+                  for i, p, v in zip(self.ids, priority, max_speed)}
+        self.hub = Hub(config, TokenStore(tokens=tokens), clock=self.clock)
+        rng = np.random.default_rng([faults.seed, 2727])
+        self._loss_rng = np.random.default_rng([faults.seed, 2728])
+        self.ignores = rng.random(self.n) < faults.ignore
+        self.drops = rng.random(self.n) < faults.dropout
+        self.drop_fraction = rng.random(self.n)  # where in its flight a dropping link goes down
+        self.conns: list[MemoryConnection | None] = [None] * self.n
+        self.state = np.zeros(self.n, dtype=np.int8)  # 0 not yet registered, 1 cleared, 2 refused, 3 link closed
+        self.revision = np.zeros(self.n, dtype=np.int64)  # the revision each drone flies
+        self.revisions_received = np.zeros(self.n, dtype=np.int64)
+        # the two directions of the link: (sent at UNIX s, drone, message), oldest first (one
+        # latency for every message: first in, first delivered)
+        self._to_hub: collections.deque[tuple[float, int, Any]] = collections.deque()
+        self._to_drone: collections.deque[tuple[float, int, Any]] = collections.deque()
+        self.next_cycle: float | None = None
+        self.cycle_wall: list[float] = []  # s, each cycle on this machine (compute, apply, send)
+        self.cycle_compute: list[float] = []  # s, its monitoring + deconfliction
+        self.sent = {"telemetry": 0, "revisions": 0, "acks": 0}
+        self.lost = {"telemetry": 0, "dropped_links": 0}
+        self.refused: dict[str, str] = {}
+        self._telemetry_every: int | None = None
+
+    # ---------------------------------------------------------------- the protocol's two ends
+    async def _register(self, fb: FlightBatch, i: int) -> None:
+        conn = MemoryConnection(i, f"sim:{self.ids[i]}", self._to_drone)
+        conn.clock = self.clock
+        w = self.plans[i]
+        body = m.PlanBody(priority=0, max_speed=float(fb.max_speed[i]), waypoints=w.tolist())
+        msg = m.Register(id=self.ids[i], token=TOKEN, epoch=EPOCH, plan=body, revision=0)
+        reply, _ = await protocol.register(self.hub, msg, conn)
+        if isinstance(reply, m.Accepted):
+            self.conns[i] = conn
+            self.state[i] = 1
+        else:
+            self.state[i] = 2
+            self.refused[self.ids[i]] = reply.reason if isinstance(reply, m.Rejected) else "no clearance (retry)"
+            fb.cancel(np.array([i]))  # no clearance: not taken off
+
+    def _deliver_to_hub(self) -> None:
+        due = self.clock.time() - self.faults.latency + 1e-9
+        wire = self._to_hub
+        while wire and wire[0][0] <= due:
+            _, i, msg = wire.popleft()
+            conn = self.conns[i]
+            if conn is not None and not conn.closed.is_set():
+                protocol.receive(self.hub, conn, self.ids[i], msg)
+
+    def _deliver_to_drones(self, fb: FlightBatch) -> None:
+        due = self.clock.time() - self.faults.latency + 1e-9
+        wire = self._to_drone
+        revised: dict[int, np.ndarray] = {}
+        while wire and wire[0][0] <= due:
+            _, i, msg = wire.popleft()
+            if not isinstance(msg, m.PlanRevision) or self.state[i] != 1 or fb.phase[i] == DONE:
+                continue
+            self.revisions_received[i] += 1
+            if self.ignores[i]:
+                continue  # non-conforming: flies on as it likes, says nothing
+            revised[i] = np.asarray(msg.waypoints, dtype=float)
+            self.revision[i] = msg.revision
+            self._to_hub.append((self.clock.time(), i, m.Ack(revision=msg.revision, accepted=True)))
+            self.sent["acks"] += 1
+        fb.revise(revised)  # applied, then acked (the acks above reach the hub after this tick)
+
+    def _close(self, i: int, dropped: bool = False) -> None:
+        conn = self.conns[i]
+        if conn is not None:
+            conn.closed.set()
+            self.hub.detach(conn)
+            self.conns[i] = None
+        self.state[i] = 3
+        if dropped:
+            self.lost["dropped_links"] += 1
+
+    def _telemetry(self, fb: FlightBatch) -> None:
+        rows = np.flatnonzero((self.state == 1) & fb.airborne)
+        if rows.size == 0:
+            return
+        t = fb.t
+        p = fb.vehicle.measured_position()[rows]
+        v = fb.vehicle.measured_velocity()[rows]
+        late = fb.lateness(t, p, rows)
+        keep = self._loss_rng.random(rows.size) >= self.faults.loss
+        self.lost["telemetry"] += int((~keep).sum())
+        stamp = self.clock.time()
+        wire = self._to_hub
+        for i, pj, vj, lj, rj in zip(rows[keep].tolist(), p[keep].tolist(), v[keep].tolist(), late[keep].tolist(),
+                                     self.revision[rows[keep]].tolist()):
+            wire.append((stamp, i, m.Telemetry(time=stamp, position=pj, velocity=vj, schedule_offset=lj, revision=rj)))
+        self.sent["telemetry"] += int(rows.size)
+
+    # ---------------------------------------------------------------- one step, before each tick
+    async def step(self, fb: FlightBatch) -> None:
+        """Everything the protocol does at the plan clock's next tick ``fb.t``: time, registrations,
+        deliveries, telemetry, the hub's cycle when due, link closes."""
+        t = fb.t
+        self.clock.set(EPOCH + t)
+        appear = np.flatnonzero((self.state == 0) & ((fb.phase != WAITING) | (fb.k_hold <= fb.k)))
+        for i in appear.tolist():
+            await self._register(fb, i)
+        if self.next_cycle is None and appear.size:
+            self.next_cycle = self.clock.time()
+        for i in np.flatnonzero((self.state == 1) & (fb.phase == DONE)).tolist():
+            self._close(i)  # landed: the link closes
+        flying = (self.state == 1) & self.drops & (fb.phase != WAITING)
+        if flying.any():
+            span = fb.t_end - fb.t0
+            gone = flying & (t >= fb.t0 + self.drop_fraction * span)
+            for i in np.flatnonzero(gone).tolist():
+                self._close(i, dropped=True)
+        self._deliver_to_hub()
+        if self._telemetry_every is None:
+            self._telemetry_every = max(1, int(round(self.config.telemetry_period / fb.period)))
+        if fb.k % self._telemetry_every == 0:
+            self._telemetry(fb)
+            self._deliver_to_hub()  # zero latency: the sample is there for a cycle at this instant
+        if self.next_cycle is not None and self.clock.time() >= self.next_cycle - 1e-9:
+            w0 = time.perf_counter()
+            res = await self.hub.cycle()
+            self.cycle_wall.append(time.perf_counter() - w0)
+            self.cycle_compute.append(res.duration)
+            self.next_cycle += self.config.tau
+        self._deliver_to_drones(fb)
+
+    def report(self) -> dict[str, Any]:
+        """Revisions, refusals, messages and the hub's cycle times."""
+        hub = self.hub
+        wall = np.array(self.cycle_wall)
+        compute = np.array(self.cycle_compute)
+        q = lambda a, p: float(np.percentile(a, p)) if a.size else None  # noqa: E731
+        issued = np.array([hub.drones[i].revision if i in hub.drones else 0 for i in self.ids])
+        self.sent["revisions"] = int(issued.sum())
+        return {
+            "hub": {
+                "cycles": len(self.cycle_wall),
+                "cycle_wall_s": {"p50": q(wall, 50), "p99": q(wall, 99), "max": float(wall.max()) if wall.size else None},
+                "cycle_compute_s": {"p50": q(compute, 50), "max": float(compute.max()) if compute.size else None},
+                "revisions_issued": int(issued.sum()),
+                "revisions_per_drone": {"mean": float(issued.mean()) if issued.size else 0.0,
+                                        "max": int(issued.max()) if issued.size else 0},
+                "drones_revised": int((issued > 0).sum()),
+                "refused": self.refused,
+                "bad_messages": hub.bad_messages,
+                "conflicts_recorded": hub.conflicts.next_id - 1,
+            },
+            "link": {
+                "latency_s": self.faults.latency,
+                "telemetry_sent": self.sent["telemetry"],
+                "telemetry_lost": self.lost["telemetry"],
+                "telemetry_received": hub.telemetry_received,
+                "acks_sent": self.sent["acks"],
+                "links_dropped": self.lost["dropped_links"],
+                "drones_ignoring_revisions": int(self.ignores.sum()),
+                "revisions_ignored": int(self.revisions_received[self.ignores].sum()),
+            },
+        }
