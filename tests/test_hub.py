@@ -856,3 +856,32 @@ async def test_fly_with_hub_swaps_the_plan_mid_flight(tmp_path):
     assert planned.min() < 2.5 and flown.min() >= delta, (planned.min(), flown.min())
     for r, p in ((r_hi, hi), (r_lo, lo)):
         assert r.metrics["finish_time"] == pytest.approx(p.waypoints[-1, 3], abs=0.5)
+
+
+def test_a_drone_reporting_before_its_plan_starts_is_predicted_on_its_way_to_its_start():
+    """Issue 27 (found in fast time): a drone in the air before its plan starts (flying to its
+    first waypoint, its follower's flying start) was invisible to the cycle until its plan began;
+    it is airspace all the same: predicted from where it is now to its first waypoint at t0."""
+    wp = np.array([[0, 0, 30, 10.0], [100, 0, 30, 20.0]])
+    est = estimate_trajectory(wp, now=4.0, horizon=20.0, tau=1.0, anchor=np.array([-30.0, 0.0, 30.0]), phase=10.0)
+    np.testing.assert_allclose(est[0], [-30.0, 0.0, 30.0, 4.0])  # where it is now
+    np.testing.assert_allclose(est[:, 3], np.arange(4.0, 21.0))
+    at_start = est[est[:, 3] == 10.0][0]
+    np.testing.assert_allclose(at_start[:3], [0.0, 0.0, 30.0])  # at its first waypoint at t0
+    np.testing.assert_allclose(est[est[:, 3] == 7.0][0, 0], -15.0)  # on its way there
+    # without a report it is not in the air as far as the hub knows: the plan from t0 on
+    np.testing.assert_allclose(estimate_trajectory(wp, now=4.0, horizon=20.0, tau=1.0, phase=10.0)[0, 3], 10.0)
+
+
+def test_within_speed_slows_only_the_segments_over_max_speed_after_the_splice():
+    from utm4d.hub.cycle import within_speed
+
+    wp = np.array([[0, 0, 0, 0.0], [30, 0, 0, 1.0], [60, 0, 0, 2.0], [80.2, 0, 0, 3.0], [100, 0, 0, 4.0]])
+    out = within_speed(wp, max_speed=20.0, t_from=1.5)  # 30 m/s before t_from stays (not the splice's)
+    np.testing.assert_allclose(out[:3], wp[:3])
+    assert out[3, 3] == pytest.approx(2.0 + 20.2 / 20.0)  # 20.2 m/s slowed to 20 m/s ...
+    assert out[4, 3] == pytest.approx(out[3, 3] + 1.0)  # ... the rest of the plan later by what that adds
+    np.testing.assert_allclose(out[:, :3], wp[:, :3])
+    seg = np.diff(out, axis=0)
+    assert (np.linalg.norm(seg[2:, :3], axis=1) / seg[2:, 3] <= 20.0 * (1 + 1e-6)).all()
+    assert within_speed(wp, 40.0, 0.0) is wp  # nothing over: unchanged

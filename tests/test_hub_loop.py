@@ -150,3 +150,111 @@ def test_bad_link_faults_are_refused():
     for bad in (LinkFaults(loss=1.5), LinkFaults(latency=-1), LinkFaults(ignore=float("nan"))):
         with pytest.raises(ValueError):
             bad.check()
+
+
+# ------------------------------------------------------------------ the paper's in-flight tests, fast time
+def _paper(scenario: int):
+    """The paper's scenario 1 (uav0, uav1) or 2 (uav0-2): the packaged plans, the demo's hub
+    settings, flown in fast time against the hub's own service (what ``utm4d demo`` flies in
+    real time over MAVLink and WebSockets, tests/test_inflight.py)."""
+    from utm4d import demo
+
+    plans = [p for p in demo.default_plans() if p.id in demo.SCENARIOS[scenario].drones]
+    wps = [p.waypoints for p in plans]
+    ids = [p.id for p in plans]
+    holder: list[HubInTheLoop] = []
+    cfg = HubConfig(safety_distance=demo.SAFETY_DISTANCE, tau=demo.TAU, horizon=demo.HORIZON)
+
+    def make(fb) -> HubInTheLoop:
+        holder.append(HubInTheLoop(wps, ids, [p.priority for p in plans], [p.max_speed for p in plans], cfg,
+                                   start=fb.t))
+        return holder[0]
+
+    vmax = np.array([p.max_speed for p in plans])
+    f = fly(wps, vmax, ids, demo.SAFETY_DISTANCE, policy="hub", perturbations=Perturbations(seed=0), hub=make)
+    return f, holder[0], plans, demo
+
+
+@pytest.mark.parametrize("scenario", [1, 2])
+def test_paper_scenarios_in_fast_time_revise_only_uav0_and_fly_on_schedule_separated(scenario):
+    f, loop, plans, demo = _paper(scenario)
+    hub = loop.hub
+    records = [hub.conflicts[c] for c in sorted(hub.conflicts)]
+    first = records[0]
+    assert {first.a, first.b} == {"uav0", "uav1"} and abs(first.time - EPOCH - 15.0) < 2.5 and first.distance < 10.0
+    assert {r["drone"] for c in records for r in c.revisions} == {"uav0"}  # the lower priority one only
+    assert not [c for c in records if "uav2" in (c.a, c.b)]  # scenario 2: no new conflict with uav2
+    assert hub.drones["uav0"].revision >= 1 and all(hub.drones[p.id].revision == 0 for p in plans[1:])
+    revised = hub.drones["uav0"].waypoints  # its revision is a detour: longer than its 100 m plan
+    assert np.linalg.norm(np.diff(revised[:, :3], axis=0), axis=1).sum() > 100.5
+    # flown: on schedule (the last waypoint reached within the demo's tolerance of its time) ...
+    for k, p in enumerate(plans):
+        i_end = np.flatnonzero(f.tracks.air[:, k])[-1]
+        assert np.linalg.norm(f.tracks.pos[i_end, k] - p.waypoints[-1, :3]) < 1.0
+    assert (f.delay <= demo.FINISH_TOLERANCE).all(), f.delay
+    # ... and separated: no flown loss of separation, in plan or outside it
+    assert f.losses.pairs == 0, f.report()["losses"]
+
+
+def _space_error(track_t: np.ndarray, track_p: np.ndarray, air: np.ndarray, wp: np.ndarray) -> float:
+    """m: the largest distance of a drone's airborne samples (inside its plan's span) from its
+    plan's path, the closest point within 5 s of the sample's time (the follower's space error)."""
+    from utm4d.plans import position_at
+
+    on = air & (track_t >= wp[0, 3]) & (track_t <= wp[-1, 3])
+    t, p = track_t[on], track_p[on].astype(float)
+    dense_t = np.arange(wp[0, 3], wp[-1, 3] + 1e-9, 0.05)
+    dense = position_at(wp, dense_t)
+    worst = 0.0
+    for ti, pi in zip(t, p):  # post-processing of a test: a few hundred samples
+        near = np.abs(dense_t - ti) <= 5.0
+        worst = max(worst, float(np.linalg.norm(dense[near] - pi, axis=1).min()))
+    return worst
+
+
+@pytest.fixture(scope="module")
+def ring():
+    """The ring (issue 25, item 4) flown once on the virtual clock through the hub's own service."""
+    from utm4d import demo
+    from utm4d.scenarios import ring_plans
+
+    plans = ring_plans()
+    wps = [p.waypoints for p in plans]
+    ids = [p.id for p in plans]
+    cfg = HubConfig(safety_distance=10.0, tau=5.0, horizon=demo.HORIZON)
+    holder: list[HubInTheLoop] = []
+
+    def make(fb) -> HubInTheLoop:
+        holder.append(HubInTheLoop(wps, ids, [p.priority for p in plans], [p.max_speed for p in plans], cfg,
+                                   start=fb.t))
+        return holder[0]
+
+    vmax = np.array([p.max_speed for p in plans])
+    f = fly(wps, vmax, ids, 10.0, policy="hub", perturbations=Perturbations(seed=0), hub=make)
+    return f, holder[0].hub, wps, ids, cfg
+
+
+def test_the_ring_in_fast_time_through_the_hub(ring):
+    """Eight drones through one point at one instant: the flown distance of every pair >= delta,
+    every plan the hub sent within max speed and PX4's limits, no drone further from its plan's
+    path than the margin."""
+    from utm4d.kinematics import DynamicLimits, violations
+
+    f, hub, wps, ids, cfg = ring
+    assert f.losses.pairs == 0, f.report()["losses"]
+    revisions = {i: hub.drones[i].revision for i in ids}
+    assert sum(revisions.values()) >= 7 and revisions["ring7"] == 0, revisions  # all but the top priority give way
+    for k, i in enumerate(ids):
+        final = hub.drones[i].waypoints
+        assert violations(final, DynamicLimits(5.0), reference=wps[k]) == [], i
+        assert _space_error(f.tracks.t, f.tracks.pos[:, k], f.tracks.air[:, k], final) <= cfg.margin, i
+
+
+@pytest.mark.xfail(strict=True, reason="issue 25: the hub's revisions ask ~99.6 % of max speed, leaving no "
+                   "headroom to catch up: ring0 reaches its last waypoint 2.5 s after its revised time")
+def test_the_ring_in_fast_time_keeps_the_revised_schedule(ring):
+    f, hub, wps, ids, _ = ring
+    for k, i in enumerate(ids):
+        final = hub.drones[i].waypoints
+        arrived = f.delay[k] + wps[k][-1, 3]  # at its last waypoint (within 1 m), plan clock s
+        assert abs(arrived - final[-1, 3]) <= 1.0, (i, arrived, final[-1, 3])  # the issue's 1 s

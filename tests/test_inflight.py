@@ -1,10 +1,12 @@
 """The paper's in-flight tests (section 4.2, Fig. 14-16) end to end: ``utm4d.demo`` / ``utm4d demo``.
 
-Slow part: the three scenarios at once, each in a process of its own (separate hubs, ports,
-vehicles: 8 mocked PX4s over real MAVLink/UDP, 8 MAVSDK flights, 3 hubs over real WebSockets), in
-real time (~85 s in all). Every distance asserted is computed here from the flown logs (the
-vehicles' reported positions, one plan clock). Fast part: the result table, the JSON, the plots and
-the CLI wiring on a synthetic result, and the packaged plans.
+Slow part: scenario 3 (uav0 on the constant-speed follower, resolved once) in a process of its
+own (3 mocked PX4s over real MAVLink/UDP, 3 MAVSDK flights, the hub over a real WebSocket), in real
+time (~80 s). Every distance asserted is computed here from the flown logs (the vehicles' reported
+positions, one plan clock). Scenarios 1 and 2 fly in fast time on the virtual clock, through the
+hub's own service (tests/test_hub_loop.py), and scenario 1 in real time is CI's main command
+(``utm4d demo``). Fast part: the result table, the JSON, the plots and the CLI wiring on a synthetic
+result, and the packaged plans.
 """
 
 from __future__ import annotations
@@ -192,11 +194,11 @@ def fly_scenario(n: int) -> tuple[demo.DemoResult, list[str]]:
 
 @pytest.fixture(scope="module")
 def flown(tmp_path_factory):
-    """The three scenarios at once, each in a process of its own (one event loop with all 8
-    vehicles, flights and 3 hubs needs a whole core: on a loaded 2-core machine it fell behind);
-    results by scenario number, plots written."""
-    with concurrent.futures.ProcessPoolExecutor(3, mp_context=multiprocessing.get_context("spawn")) as pool:
-        flights = list(pool.map(fly_scenario, (1, 2, 3)))
+    """Scenario 3 in a process of its own (one event loop with the vehicles, flights and hub
+    needs a whole core: on a loaded 2-core machine it fell behind); results by scenario number,
+    plots written."""
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        flights = list(pool.map(fly_scenario, (3,)))
     out = tmp_path_factory.mktemp("inflight")
     for r, _ in flights:
         r.plot_files = demo.write_plots(r, out)
@@ -222,58 +224,7 @@ def _revised_drones(r: demo.DemoResult) -> set[str]:
     return {v["drone"] for c in r.conflicts for v in c["resolution"]["revisions"]}
 
 
-def _assert_on_schedule_and_separated(r: demo.DemoResult, drones: dict[str, demo.DroneReport]) -> None:
-    for d in drones.values():
-        assert d.finish_time is not None and abs(d.finish_time - d.scheduled_finish) <= FINISH_TOL, d
-    ids = sorted(drones)
-    for i, a in enumerate(ids):
-        for b in ids[i + 1 :]:
-            dist, at = min_distance(r.logs[a], r.logs[b])
-            assert dist >= DELTA, (a, b, dist, at)
-
-
-@pytest.mark.cpu(3)
-@pytest.mark.slow
-def test_scenario_1_two_drones_only_the_lower_priority_one_is_revised(flown):
-    r = flown[1]
-    drones = _check_common(r, ("uav0", "uav1"))
-    # the conflict at t = 15 s between uav0 (priority 0) and uav1 (priority 1) was found ...
-    first = min(r.conflicts, key=lambda c: c["id"])
-    assert set(first["drones"]) == {"uav0", "uav1"} and abs(first["time"] - r.start - 15.0) < 2.5
-    assert first["distance"] < DELTA
-    # ... and resolved by revising uav0 only; the planned revision is longer than the original plan
-    assert _revised_drones(r) == {"uav0"}
-    assert drones["uav0"].revisions >= 1 and drones["uav1"].revisions == 0
-    assert drones["uav0"].length_m > 100.5
-    _assert_on_schedule_and_separated(r, drones)
-
-
-@pytest.mark.cpu(3)
-@pytest.mark.slow
-def test_scenario_2_three_drones_same_resolution_on_schedule_separated(flown):
-    r = flown[2]
-    drones = _check_common(r, ("uav0", "uav1", "uav2"))
-    first = min(r.conflicts, key=lambda c: c["id"])  # the same conflict, resolved on uav0
-    assert set(first["drones"]) == {"uav0", "uav1"} and abs(first["time"] - r.start - 15.0) < 2.5
-    assert [v["drone"] for v in first["resolution"]["revisions"]] == ["uav0"]
-    assert drones["uav0"].revisions >= 1 and drones["uav1"].revisions == 0
-    assert drones["uav2"].scheduled_finish == 45.0
-    _assert_on_schedule_and_separated(r, drones)
-
-
-@pytest.mark.cpu(3)
-@pytest.mark.slow
-def test_scenario_2_no_new_conflict_with_uav2(flown):
-    """The paper: "the same resolution, and no new conflict with UAV 2" (uav0's revised plan passes
-    (80, 0) at 30 s, uav2 at 37.5 s: 14.3 m on schedule, above delta + margin)."""
-    r = flown[2]
-    with_uav2 = [c for c in r.conflicts if "uav2" in c["drones"]]
-    assert not with_uav2, with_uav2
-    assert _revised_drones(r) == {"uav0"}
-    assert {d.id: d.revisions for d in r.drones}["uav2"] == 0
-
-
-@pytest.mark.cpu(3)
+@pytest.mark.cpu(1)
 @pytest.mark.slow
 def test_scenario_3_constant_speed_runs_late_and_loses_separation_to_uav2(flown):
     r = flown[3]

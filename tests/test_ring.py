@@ -1,15 +1,15 @@
 """The ring (issue 25): eight drones through one point at one instant, through the hub.
 
-Fast: the shipped and packaged ring files are ``utm4d.scenarios.ring_plans()``. Slow: ``utm4d
-demo --scenario 4`` on eight mocked PX4s (real MAVLink over UDP, MAVSDK flights, the real hub over
-a WebSocket), and on eight real PX4 SITL when present: every drone completes, the flown distance
+Fast: the shipped and packaged ring files are ``utm4d.scenarios.ring_plans()``; the ring itself
+flies in fast time on the virtual clock through the hub's own service (tests/test_hub_loop.py,
+where the real-time mocked run was replaced: it took ~100 s of eight cores and varied with the
+machine's load). Slow: ``utm4d demo --scenario 4`` on eight real PX4 SITL when present: every drone completes, the flown distance
 of every pair stays >= delta, every plan the hub sent is within the drone's max speed and
 PX4's acceleration and jerk limits, and no drone strays further from its plan than the margin.
 """
 
 from __future__ import annotations
 
-import asyncio
 import json
 import os
 import subprocess
@@ -57,17 +57,6 @@ def check_ring(drones, pairs, flown, original, margin: float) -> None:
         wp = np.asarray(flown[d["id"]])
         assert violations(wp, DynamicLimits(5.0), reference=np.asarray(original[d["id"]])) == [], d["id"]
         assert d["space_error_max"] <= margin, d
-
-
-@pytest.mark.slow
-@pytest.mark.cpu(8)  # eight vehicles, eight flights and the hub in real time: beside other tests (3 tokens,
-# a fresh-clone dry run, 2026-12-24) ring0 strayed 2.69 m from its plan, 0.73 m alone
-def test_the_ring_through_the_hub_on_mocked_px4():
-    r = asyncio.run(demo.run_demo(demo.DemoConfig(scenario=4)))
-    doc = json.loads(json.dumps(r.to_dict()))  # what --json prints
-    print(demo.format_result(r))
-    check_ring(doc["drones"], doc["pairs"], {d["id"]: d["waypoints"] for d in doc["drones"]},
-               {d["id"]: d["original"] for d in doc["drones"]}, doc["margin"])
 
 
 @pytest.mark.px4

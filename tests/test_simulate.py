@@ -106,3 +106,44 @@ def test_a_bad_traffic_file_names_the_field(tmp_path):
     r = run_cli(f)
     assert r.returncode == 2 and "far" in r.stderr and "max_speed" in r.stderr, r.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_losses_are_marked_in_plan_only_where_both_drones_fly_their_plans():
+    from utm4d.simulation.losses import FlownLosses
+
+    lo = FlownLosses(np.array([0, 0, 1]), np.array([1, 2, 2]), np.array([-5.0, 50.0, 95.0]),
+                     np.array([-1.0, 60.0, 99.0]), np.array([10.0, 20.0, 30.0]), 1.0, 50.0)
+    lo.mark_in_plan(np.array([0.0, 0.0, 10.0]), np.array([100.0, 90.0, 100.0]))
+    # before both plans started; during both; after drone 1's plan ended (its settling)
+    assert lo.in_plan.tolist() == [False, True, False]
+    s = lo.summary()
+    assert s["in_plan"] == {"pairs": 1, "events": 1, "per_flight_hour": 1.0, "min_distance_m": 20.0}
+    assert s["outside_plans"]["events"] == 2 and s["outside_plans"]["min_distance_m"] == 10.0
+
+
+def test_simulate_refuses_link_faults_that_make_no_sense(tmp_path, capsys):
+    from utm4d.cli import main
+
+    traffic = tmp_path / "t.yaml"
+    assert main(["generate", "mixed", "4", "--seed", "1", "-o", str(traffic)]) == 0
+    capsys.readouterr()
+    for opt, value in (("--telemetry-loss", "1.5"), ("--ignore-revisions", "2"), ("--latency", "11")):
+        assert main(["simulate", str(traffic), "--policy", "hub", opt, value]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and opt in err[0], err
+
+
+def test_the_simulate_battery_has_a_speed_and_a_safety_part_on_its_own_seeds():
+    from utm4d.bench import make_config
+    from utm4d.bench.simulate import table_rows
+
+    cfg = make_config("simulate", quick=True)
+    assert cfg.seed == 21  # not the seed the hub policy was looked into with (11)
+    speed = [(p["policy"], p["n_uavs"]) for p in cfg.points if p["part"] == "speed"]
+    safety = [(p["density_multiple"], p["policy"]) for p in cfg.points if p["part"] == "safety"]
+    assert ("filed", 100) in speed and ("hub", 100) in speed
+    assert {pol for _, pol in safety} == {"filed", "resolved", "hub", "resolved+hub"}
+    assert {m for m, _ in safety} == {1.0, 16.0}
+    fake = {"points": [dict(p, summary={}) for p in cfg.points]}
+    rows = table_rows(fake)  # a point without figures prints dashes, not a crash
+    assert any("resolved+hub" in r for r in rows) and any("hub" in r and "-" in r for r in rows)

@@ -612,9 +612,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         flown, extra = sim.policy_plans(policy, scenario, delta, tau)
         span = max(w[-1, 3] for w in flown) - min(w[0, 3] for w in flown)
         hub = None
-        if policy == "hub":
+        if policy in sim.WITH_HUB:  # the drones file the plans they fly (as filed, or resolved)
             priority = [p.priority for p in plans]
-            hub = lambda fb: HubInTheLoop(filed, ids, priority, max_speed, hub_cfg, faults, start=fb.t)  # noqa: E731
+            hub = lambda fb, w=flown: HubInTheLoop(w, ids, priority, max_speed, hub_cfg, faults, start=fb.t)  # noqa: E731
         with progress.bar(span, f"simulate {policy}", "s", delay=1.0) as bar:
             f = sim.fly(flown, max_speed, ids, delta, filed, policy=policy, perturbations=pert, rate_hz=args.rate,
                         sample_hz=args.sample, progress=lambda done, total: bar.set(min(done, span)), hub=hub)
@@ -637,17 +637,19 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print_json(doc)
         return EXIT_INTERRUPTED if interrupted else EXIT_OK
     print(f"{args.traffic}: {_n(len(plans), 'plan')}, delta {delta:g} m; perturbations {vars(pert)}")
-    print(f"{'policy':10} {'flight h':>8} {'pairs':>6} {'events':>7} {'per FH':>8} {'min m':>7} {'in loss s':>9} "
-          f"{'dev p95 m':>9} {'late p95 s':>10} {'wall s':>7} {'x real':>7}")
+    print(f"{'policy':12} {'flight h':>8} {'pairs':>6} {'events':>7} {'per FH':>8} {'min m':>7} {'in plan':>7} "
+          f"{'min m':>7} {'in loss s':>9} {'dev p95 m':>9} {'late p95 s':>10} {'wall s':>7} {'x real':>7}")
     for r in reports:
         lo = r["losses"]
-        print(f"{r['policy']:10} {lo['flight_hours']:8.2f} {lo['pairs']:6d} {lo['events']:7d} "
-              f"{(lo['per_flight_hour'] or 0):8.2f} {_fmt(lo['min_distance_m'], '7.1f')} {lo['time_in_loss_s']:9.1f} "
+        ip = lo.get("in_plan", {})
+        print(f"{r['policy']:12} {lo['flight_hours']:8.2f} {lo['pairs']:6d} {lo['events']:7d} "
+              f"{(lo['per_flight_hour'] or 0):8.2f} {_fmt(lo['min_distance_m'], '7.1f')} {ip.get('events', 0):7d} "
+              f"{_fmt(ip.get('min_distance_m'), '7.1f')} {lo['time_in_loss_s']:9.1f} "
               f"{_fmt(r['deviation_m']['p95'], '9.1f')} {_fmt(r['arrival_delay_s']['p95'], '10.1f')} {r['wall_s']:7.1f} "
               f"{r['speed_vs_real_time']:7.1f}")
         if "hub" in r:
             h, lk = r["hub"], r["link"]
-            print(f"{'':10} hub: {h['cycles']} cycles (p50 {_fmt(h['cycle_wall_s']['p50'], '.3f')} s, max "
+            print(f"{'':12} hub: {h['cycles']} cycles (p50 {_fmt(h['cycle_wall_s']['p50'], '.3f')} s, max "
                   f"{_fmt(h['cycle_wall_s']['max'], '.3f')} s), {h['revisions_issued']} revisions to "
                   f"{h['drones_revised']} drones, {len(h['refused'])} refused; telemetry lost "
                   f"{lk['telemetry_lost']}/{lk['telemetry_sent']}, links dropped {lk['links_dropped']}")
@@ -1148,9 +1150,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("simulate", cmd_simulate, "fly a whole traffic in fast time (batch follower and PX4-like vehicles) and "
                                       "count the flown losses of separation, per policy")
     p.add_argument("traffic", metavar="TRAFFIC", help="scenario file (plans, params: delta, tau), e.g. from utm4d generate")
-    p.add_argument("--policy", choices=["filed", "resolved", "hub", "all"], default="all",
+    p.add_argument("--policy", choices=["filed", "resolved", "hub", "resolved+hub", "all"], default="all",
                    help="filed: plans as filed; resolved: utm4d resolve's plans, before take-off; hub: the hub "
-                        "(utm4d serve's service, on a virtual clock) in the loop; all (default)")
+                        "(utm4d serve's service, on a virtual clock) in the loop; resolved+hub: both; all (default)")
     p.add_argument("--delta", type=POSITIVE_M, default=None, help="safety distance, m (default: the scenario's)")
     p.add_argument("--tau", type=POSITIVE_S, default=None, help="tau, s (default: the scenario's)")
     p.add_argument("--cell", default=None, help=argparse.SUPPRESS)

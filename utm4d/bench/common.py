@@ -77,6 +77,10 @@ STRUCTURED_POINTS = (("corridor", 100), ("corridor", 400), ("depot", 50), ("depo
                      ("mixed", 500), ("mixed", 2000))
 STRUCTURED_QUICK = (("corridor", 40), ("depot", 15), ("mixed", 200))
 SIMULATE_N = (500, 2000, 10_000)
+SIMULATE_HUB_N = (500, 2000)  # the hub in the loop at these sizes too (10 000: ~15 min, by hand)
+SIMULATE_SAFETY_N = 500  # drones of the safety part, at each density multiple and policy
+SIMULATE_SAFETY_DENSITIES = (1, 4, 16)
+SIMULATE_SEED = 21  # first seed of the simulate battery (the cases looked into while building: seed 11)
 SIMULATE_HORIZON = 300.0  # s of traffic (issue 27: 2 000 drones, 300 s)
 STRUCTURED_SEED = 100  # the structured generators were developed on seeds 0-3: report on others
 
@@ -102,7 +106,7 @@ def make_config(
     """
     random_phase, climb, chosen = False, 1.0, []
     if seed is None:
-        seed = STRUCTURED_SEED if battery == "structured" else 0
+        seed = {"structured": STRUCTURED_SEED, "simulate": SIMULATE_SEED}.get(battery, 0)
     if battery == "uavs":
         ns = [10, 30] if quick else UAVS_N
         points = [dict(n_uavs=n, width=PAPER_WIDTH, horizon=PAPER_HORIZON) for n in ns]
@@ -154,9 +158,19 @@ def make_config(
         ts_budget, ex_budget = 10.0, 10.0
     elif battery == "simulate":  # issue 27: fast-time flight of the whole traffic (bench.simulate)
         ns = (100, 300) if quick else SIMULATE_N
+        hub_ns = (100,) if quick else SIMULATE_HUB_N
         if max_uavs is not None:
             ns = [n for n in ns if n <= max_uavs]
-        points = [dict(n_uavs=n, width=width_for_density(n, SCALE_DENSITY), horizon=SIMULATE_HORIZON) for n in ns]
+            hub_ns = [n for n in hub_ns if n <= max_uavs]
+        points = [dict(part="speed", policy="filed", n_uavs=n, width=width_for_density(n, SCALE_DENSITY),
+                       horizon=SIMULATE_HORIZON) for n in ns]
+        points += [dict(part="speed", policy="hub", n_uavs=n, width=width_for_density(n, SCALE_DENSITY),
+                        horizon=SIMULATE_HORIZON) for n in hub_ns]
+        n_safe = 100 if quick else SIMULATE_SAFETY_N
+        mult = densities if densities is not None else ((1, 16) if quick else SIMULATE_SAFETY_DENSITIES)
+        points += [dict(part="safety", policy=pol, n_uavs=n_safe, density_multiple=float(m_),
+                        width=width_for_density(n_safe, SCALE_DENSITY * m_), horizon=SIMULATE_HORIZON)
+                   for m_ in mult for pol in ("filed", "resolved", "hub", "resolved+hub")]
         rep = 1
         ts_budget, ex_budget = 10.0, 10.0
     else:

@@ -42,7 +42,9 @@ def estimate_trajectory(
 
     ``waypoints`` (n, 4) x, y, z (m) and t (hub s); the plan is shifted by ``schedule_offset`` s
     (> 0: late) and, if ``anchor`` (x, y, z at ``now``) is given, starts at the reported position and
-    rejoins the plan at its next waypoint. Samples at ``phase + k tau`` (hub s; the hub passes the
+    rejoins the plan at its next waypoint (a drone reporting before its plan starts, flying to its
+    start or waiting there, is predicted on its way to its first waypoint: it is in the air, and
+    what it flies before the plan is airspace too). Samples at ``phase + k tau`` (hub s; the hub passes the
     shifted plan's first waypoint time, so the samples fall on the plan's own tau grid in plan time
     and a revision lands where the next cycle samples it), preceded by the anchor at ``now`` and
     followed by the final waypoint if it falls inside the horizon; as in :func:`plans.resample`, a
@@ -58,7 +60,7 @@ def estimate_trajectory(
     if wp[-1, 3] <= now or wp[0, 3] > end:
         return np.empty((0, 4))
     lead: list[float] = []
-    if anchor is not None and wp[0, 3] <= now:
+    if anchor is not None:  # from where it is now (before its plan starts too: on its way to its start)
         future = wp[wp[:, 3] > now + 1e-6]
         wp = np.vstack([np.append(np.asarray(anchor, dtype=float), now), future])
         lead = [now]
@@ -103,7 +105,7 @@ def estimate_all(drones: list["DroneSnapshot"], now: float, horizon: float, tau:
     end = now + horizon
     active = (last > now) & (first <= end)
     has_anchor = np.fromiter((d.anchor is not None for d in drones), dtype=bool, count=n)
-    anchored = active & has_anchor & (first <= now)
+    anchored = active & has_anchor  # from where it is now (before its plan starts too)
     # knots: the shifted plan; an anchored drone starts at its anchor at `now`, then its knots after now
     keep = ~anchored[owner] | (t > now + 1e-6)
     anchor_xyz = np.array([d.anchor if d.anchor is not None else (0.0, 0.0, 0.0) for d in drones], dtype=float)
@@ -453,6 +455,10 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
             [traffic.plan_points(p) for p in cluster])
         movable = np.array([drones[active[p]].movable and drones[active[p]].owned for p in cluster])
         frozen = frozen_samples(sub, now, cfg.freeze_s, movable)
+        # a plan's last waypoint inside the horizon is where it lands (a pad, a customer): never moved
+        ends = np.array([float(drones[active[p]].waypoints[-1, 3]) + drones[active[p]].schedule_offset for p in cluster])
+        last = sub.offsets[1:] - 1
+        frozen[last[sub.points[last, 3] >= ends - _SAME_TIME]] = True
         res = _resolve(sub, cfg, frozen, _zone_stage(zones, sub.n_plans, cfg) if zones is not None else None)
         t_resolve = time.perf_counter()
         moved = np.asarray(res.moved, dtype=bool) & ~frozen
@@ -547,7 +553,27 @@ def _feasible_splice(args: tuple, cfg: HubConfig, smooth: bool) -> tuple[np.ndar
             return splice_revision(plan, times, disp, moved, rejoin, **kw, smooth=level), why
         except Infeasible as e:
             why = why or str(e)
-    return splice_revision(plan, times, disp, moved, rejoin, delay=delay, max_speed=max_speed), why
+    out = splice_revision(plan, times, disp, moved, rejoin, delay=delay, max_speed=max_speed)
+    first = int(np.flatnonzero(moved)[0]) if np.any(moved) else 0
+    t_from = float(times[first - 1]) if first > 0 else float(times[0]) - _SAME_TIME
+    return within_speed(out, max_speed, t_from), why
+
+
+def within_speed(wp: np.ndarray, max_speed: float, t_from: float) -> np.ndarray:
+    """``wp`` (n, 4) with every segment from ``t_from`` (s) on slowed to ``max_speed`` (m/s) where it
+    asks more (the rest of the plan later by the time that adds, a delay): the last resort of a
+    revision that could not be made dynamically feasible, so that a splice whose interpolated
+    knots ask a fraction of a percent over max_speed is still sent (never refused by the drone's
+    own check and left unsent while the conflict comes closer)."""
+    dt = np.diff(wp[:, 3])
+    dist = np.linalg.norm(np.diff(wp[:, :3], axis=0), axis=1)
+    need = dist / max_speed
+    late = (wp[:-1, 3] >= t_from - _SAME_TIME) & (need > dt)  # the splice's segments: from t_from on
+    if not late.any():
+        return wp
+    out = wp.copy()
+    out[1:, 3] = wp[0, 3] + np.cumsum(np.where(late, need * (1 + 1e-9), dt))
+    return out
 
 
 def _sent_traffic(drones: list[DroneSnapshot], revised: dict[int, np.ndarray], est: list[np.ndarray],

@@ -25,6 +25,7 @@ from ..vehicle_batch import VehicleBatch
 
 ARRIVAL_TOLERANCE = 0.05  # m short of the final waypoint, along the last leg, that counts as arrived
 ARRIVAL_RADIUS = 10.0  # m, and no further from it than this
+REACHED_RADIUS = 1.0  # m from its final waypoint: a drone has arrived (its arrival time, against the schedule)
 SETTLE_TIME = 5.0  # s flown after the last waypoint time (to see the finish and the hold)
 LOG_MAX_DT = 0.1  # s, the log is at least 10 Hz whatever the follower rate
 MAX_OVERTIME = 60.0  # s, extra flight allowed past the settle time for a drone not yet arrived
@@ -130,6 +131,7 @@ class FlightBatch:
             self.vehicle.MAX_SUBSTEP = float(max_substep)
         self.phase = np.full(n, WAITING, dtype=np.int8)
         self.finished_at = np.full(n, np.nan)  # plan clock s each drone was done
+        self.arrived_at = np.full(n, np.nan)  # plan clock s each drone first came within REACHED_RADIUS of its goal
         self.last_command = np.zeros((n, 3))  # ENU m/s, each drone's last velocity command
         self.logs = [Log() for _ in range(n)] if log else None
         self.sub = max(1, int(math.ceil(self.period / LOG_MAX_DT - 1e-9)))
@@ -164,6 +166,11 @@ class FlightBatch:
             self.plans[i] = w
             self._goal[i] = w[-1, :3]
             self._leg[i] = _last_leg(w)
+            # a revision may end later (a delay): the settling and the overtime move with its end
+            later = int(math.ceil((float(w[-1, 3]) - self.t_end[i]) / self.period - 1e-9))
+            self.t_end[i] = float(w[-1, 3])
+            self.k_end[i] += later
+            self.k_last[i] += later
         if self.law is not None:
             self.law.set_plans({i: self.plans[i] for i in revised})
         else:
@@ -230,7 +237,10 @@ class FlightBatch:
         if fly.size:
             pos = self.vehicle.position[fly]
             to_go = ((self._goal[fly] - pos) * self._leg[fly]).sum(axis=1)
-            near = np.linalg.norm(self._goal[fly] - pos, axis=1) <= ARRIVAL_RADIUS
+            gap = np.linalg.norm(self._goal[fly] - pos, axis=1)
+            first = (gap <= REACHED_RADIUS) & np.isnan(self.arrived_at[fly]) & (self.k_main[fly] < self.k)
+            self.arrived_at[fly[first]] = self.t
+            near = gap <= ARRIVAL_RADIUS
             arrived = near & (to_go <= ARRIVAL_TOLERANCE)
             done = ((self.k_end[fly] <= self.k) & arrived) | (self.k_last[fly] <= self.k)
             if done.any():

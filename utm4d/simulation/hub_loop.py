@@ -8,9 +8,10 @@ telemetry, plan_revision, ack) over an in-memory link that hands them to the sam
 the WebSocket (:mod:`utm4d.hub.protocol`). The simulation moves the clock; the hub runs one cycle
 every tau of it (what its monitoring loop does on the wall clock), so no sleep decides anything.
 
-A drone registers (with the plan as filed) when it appears at its first waypoint, takes off only
-once accepted (a refused plan is not flown), streams telemetry every ``telemetry_period`` s while
-in the air (its measured position and velocity, the revision it flies, how late it is), applies
+A drone registers (files the plan as filed) REGISTER_LEAD s before its plan starts, takes off only
+once accepted (a refused plan is not flown), streams telemetry every ``telemetry_period`` s from
+then on (before it appears at its first waypoint: that waypoint and how late it is; then its
+measured position and velocity, the revision it flies, how late it is), applies
 each revision it receives and acks it, and closes its link once done. Link faults, each off by
 default and seeded (:class:`LinkFaults`): telemetry frames lost, a one-way latency, drones whose
 link goes down for good mid-flight, and drones that ignore revisions (neither apply nor ack them).
@@ -37,6 +38,7 @@ from .flights import DONE, WAITING, FlightBatch
 
 EPOCH = 1.8e9  # UNIX s of the plan clock's t = 0 in a simulation (any fixed value: runs repeat exactly)
 TOKEN = "simulated-drone-token"
+REGISTER_LEAD = 120.0  # s before its plan starts a drone files it (or at the simulation's start if later)
 
 
 @dataclass(frozen=True)
@@ -97,7 +99,9 @@ class HubInTheLoop:
         self.plans = [np.asarray(w, dtype=float) for w in plans]
         self.config = config
         self.faults = faults
-        self.clock = VirtualClock(EPOCH + float(start))  # the hub starts at the simulation's first tick
+        # the hub starts REGISTER_LEAD s before the flights (its first cycles see the plans as filed)
+        self.start = float(start)
+        self.clock = VirtualClock(EPOCH + min(self.start, min(float(w[0, 3]) for w in self.plans) - REGISTER_LEAD))
         tokens = {i: {"token": TOKEN, "priority": int(p), "max_speed": float(v)}
                   for i, p, v in zip(self.ids, priority, max_speed)}
         self.hub = Hub(config, TokenStore(tokens=tokens), clock=self.clock)
@@ -109,7 +113,8 @@ class HubInTheLoop:
         self.conns: list[MemoryConnection | None] = [None] * self.n
         self.state = np.zeros(self.n, dtype=np.int8)  # 0 not yet registered, 1 cleared, 2 refused, 3 link closed
         self.revision = np.zeros(self.n, dtype=np.int64)  # the revision each drone flies
-        self.revisions_received = np.zeros(self.n, dtype=np.int64)
+        self.revisions_sent = np.zeros(self.n, dtype=np.int64)  # by the hub (the hub forgets drones that left)
+        self.revisions_received = np.zeros(self.n, dtype=np.int64)  # by a drone still flying
         # the two directions of the link: (sent at UNIX s, drone, message), oldest first (one
         # latency for every message: first in, first delivered)
         self._to_hub: collections.deque[tuple[float, int, Any]] = collections.deque()
@@ -117,7 +122,7 @@ class HubInTheLoop:
         self.next_cycle: float | None = None
         self.cycle_wall: list[float] = []  # s, each cycle on this machine (compute, apply, send)
         self.cycle_compute: list[float] = []  # s, its monitoring + deconfliction
-        self.sent = {"telemetry": 0, "revisions": 0, "acks": 0}
+        self.sent = {"telemetry": 0, "acks": 0}
         self.lost = {"telemetry": 0, "dropped_links": 0}
         self.refused: dict[str, str] = {}
         self._telemetry_every: int | None = None
@@ -153,7 +158,10 @@ class HubInTheLoop:
         revised: dict[int, np.ndarray] = {}
         while wire and wire[0][0] <= due:
             _, i, msg = wire.popleft()
-            if not isinstance(msg, m.PlanRevision) or self.state[i] != 1 or fb.phase[i] == DONE:
+            if not isinstance(msg, m.PlanRevision):
+                continue
+            self.revisions_sent[i] += 1
+            if self.state[i] != 1 or fb.phase[i] == DONE:
                 continue
             self.revisions_received[i] += 1
             if self.ignores[i]:
@@ -175,13 +183,21 @@ class HubInTheLoop:
             self.lost["dropped_links"] += 1
 
     def _telemetry(self, fb: FlightBatch) -> None:
-        rows = np.flatnonzero((self.state == 1) & fb.airborne)
+        """Every cleared drone not yet done: in the air, its measured state and lateness; before it
+        appears (on its way to its first waypoint), that waypoint, at rest, late by the time past
+        its plan's start (so the hub knows of a late take-off as soon as it is late)."""
+        rows = np.flatnonzero((self.state == 1) & (fb.phase != DONE))
         if rows.size == 0:
             return
         t = fb.t
         p = fb.vehicle.measured_position()[rows]
         v = fb.vehicle.measured_velocity()[rows]
         late = fb.lateness(t, p, rows)
+        waiting = fb.phase[rows] == WAITING
+        if waiting.any():
+            p[waiting] = fb.hold_at[rows[waiting]]
+            v[waiting] = 0.0
+            late[waiting] = np.maximum(t - fb.t0[rows[waiting]], 0.0)
         keep = self._loss_rng.random(rows.size) >= self.faults.loss
         self.lost["telemetry"] += int((~keep).sum())
         stamp = self.clock.time()
@@ -192,16 +208,43 @@ class HubInTheLoop:
         self.sent["telemetry"] += int(rows.size)
 
     # ---------------------------------------------------------------- one step, before each tick
+    async def _register_due(self, fb: FlightBatch, t: float) -> None:
+        """Drones that file their plan by plan clock ``t`` s (REGISTER_LEAD s before it starts, or
+        once they appear)."""
+        due = np.flatnonzero((self.state == 0) & ((fb.phase != WAITING) | (fb.k_hold <= fb.k)
+                                                 | (fb.t0 - REGISTER_LEAD <= t)))
+        for i in due.tolist():
+            await self._register(fb, i)
+        if self.next_cycle is None and due.size:
+            self.next_cycle = self.clock.time()
+
+    async def _cycle(self) -> None:
+        w0 = time.perf_counter()
+        res = await self.hub.cycle()
+        self.cycle_wall.append(time.perf_counter() - w0)
+        self.cycle_compute.append(res.duration)
+        self.next_cycle += self.config.tau
+
+    async def _preroll(self, fb: FlightBatch) -> None:
+        """Before the first flight tick: the plans filed, the hub's cycles every tau on them."""
+        end = EPOCH + fb.t
+        t = self.clock.time()
+        while t < end - 1e-9:
+            self.clock.set(t)
+            await self._register_due(fb, t - EPOCH)
+            if self.next_cycle is not None and t >= self.next_cycle - 1e-9:
+                await self._cycle()
+            t = min(self.next_cycle, end) if self.next_cycle is not None else end
+        self._deliver_to_drones(fb)
+
     async def step(self, fb: FlightBatch) -> None:
         """Everything the protocol does at the plan clock's next tick ``fb.t``: time, registrations,
         deliveries, telemetry, the hub's cycle when due, link closes."""
         t = fb.t
+        if self.clock.time() < EPOCH + t - 1e-9 and not self.cycle_wall:
+            await self._preroll(fb)
         self.clock.set(EPOCH + t)
-        appear = np.flatnonzero((self.state == 0) & ((fb.phase != WAITING) | (fb.k_hold <= fb.k)))
-        for i in appear.tolist():
-            await self._register(fb, i)
-        if self.next_cycle is None and appear.size:
-            self.next_cycle = self.clock.time()
+        await self._register_due(fb, t)
         for i in np.flatnonzero((self.state == 1) & (fb.phase == DONE)).tolist():
             self._close(i)  # landed: the link closes
         flying = (self.state == 1) & self.drops & (fb.phase != WAITING)
@@ -217,11 +260,7 @@ class HubInTheLoop:
             self._telemetry(fb)
             self._deliver_to_hub()  # zero latency: the sample is there for a cycle at this instant
         if self.next_cycle is not None and self.clock.time() >= self.next_cycle - 1e-9:
-            w0 = time.perf_counter()
-            res = await self.hub.cycle()
-            self.cycle_wall.append(time.perf_counter() - w0)
-            self.cycle_compute.append(res.duration)
-            self.next_cycle += self.config.tau
+            await self._cycle()
         self._deliver_to_drones(fb)
 
     def report(self) -> dict[str, Any]:
@@ -230,8 +269,7 @@ class HubInTheLoop:
         wall = np.array(self.cycle_wall)
         compute = np.array(self.cycle_compute)
         q = lambda a, p: float(np.percentile(a, p)) if a.size else None  # noqa: E731
-        issued = np.array([hub.drones[i].revision if i in hub.drones else 0 for i in self.ids])
-        self.sent["revisions"] = int(issued.sum())
+        issued = self.revisions_sent
         return {
             "hub": {
                 "cycles": len(self.cycle_wall),

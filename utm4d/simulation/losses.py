@@ -60,6 +60,16 @@ class FlownLosses:
     distance: np.ndarray  # m, smallest in the event
     flight_hours: float
     safety_distance: float
+    in_plan: np.ndarray | None = None  # (events,) bool: during both drones' plans (see :meth:`mark_in_plan`)
+
+    def mark_in_plan(self, start: np.ndarray, end: np.ndarray) -> None:
+        """Flag the events that overlap the time both drones fly their plans (``start``, ``end``
+        (n,) s per drone): the others happen while one of them flies outside its plan (its
+        hold and flying start before the plan's first waypoint, or its settling after the last),
+        airspace the plans do not describe and a service cannot see in them."""
+        lo = np.maximum(start[self.a], start[self.b])
+        hi = np.minimum(end[self.a], end[self.b])
+        self.in_plan = (self.t_end > lo) & (self.t_start < hi)
 
     @property
     def pairs(self) -> int:
@@ -78,7 +88,15 @@ class FlownLosses:
             "distance_quantiles_m": {"p5": q(5), "p50": q(50), "p95": q(95)},
             "severity": {  # events by how deep inside the safety distance they came
                 f"below_{f:g}_delta": int((self.distance < f * self.safety_distance).sum()) for f in (0.25, 0.5, 0.75, 1.0)},
+            **({} if self.in_plan is None else {"in_plan": self._part(self.in_plan), "outside_plans": self._part(~self.in_plan)}),
         }
+
+    def _part(self, sel: np.ndarray) -> dict:
+        """Pairs, events, per flight hour and the closest of a subset of the events."""
+        pairs = int(np.unique(np.stack([self.a[sel], self.b[sel]], axis=1), axis=0).shape[0]) if sel.any() else 0
+        n = int(sel.sum())
+        return {"pairs": pairs, "events": n, "per_flight_hour": n / self.flight_hours if self.flight_hours > 0 else None,
+                "min_distance_m": float(self.distance[sel].min()) if n else None}
 
 
 def flown_losses(tracks: Tracks, safety_distance: float) -> FlownLosses:

@@ -6,7 +6,9 @@ Policies, on the same traffic, perturbations and seed:
 * ``resolved``: strategic deconfliction before take-off only (``utm4d resolve``'s resolver, its
   defaults), then flown without a hub;
 * ``hub``: the hub in the loop (:mod:`.hub_loop`): the plans as filed, registered with the hub's
-  own service on a virtual clock, revised in flight by its monitoring cycle.
+  own service on a virtual clock, revised in flight by its monitoring cycle;
+* ``resolved+hub``: both, as a service would run them: resolved before take-off, those plans
+  filed with the hub, revised in flight.
 
 The drones are the batch flight core (:mod:`.flights`: the ``trajectory`` follower's law and the
 PX4-like vehicle model, numpy over drones); the losses are computed from their true positions
@@ -17,6 +19,7 @@ gusts, a spread of the vehicles' PX4 parameters.
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import resource
 import time
@@ -34,7 +37,8 @@ from .flights import FlightBatch
 from .hub_loop import HubInTheLoop
 from .losses import FlownLosses, Tracks, flown_losses
 
-POLICIES = ("filed", "resolved", "hub")
+POLICIES = ("filed", "resolved", "hub", "resolved+hub")
+WITH_HUB = ("hub", "resolved+hub")  # the policies flown with the hub in the loop
 DEFAULT_SAMPLE_HZ = 2.0  # Hz of the recorded tracks (the losses' input)
 DEFAULT_SUBSTEP = 0.01  # s, the vehicles' physics step in fast time (5 ms in utm4d track)
 #: The vehicle parameters a ``spread`` varies, each by a factor drawn uniformly in [1 - s, 1 + s]:
@@ -105,7 +109,7 @@ class Flown:
     losses: FlownLosses
     finish: np.ndarray  # (n,) plan clock s each drone was done
     deviation: np.ndarray  # (n,) m, largest distance from its filed plan at the same time
-    delay: np.ndarray  # (n,) s, arrival at its last waypoint after the filed plan's
+    delay: np.ndarray  # (n,) s, arrival (within ARRIVE_RADIUS) at its last waypoint after the filed plan's end; NaN: never
     wall_s: float
     sim_s: float
     peak_mib: float
@@ -124,6 +128,7 @@ class Flown:
             "policy": self.policy, "drones": len(self.ids), "drones_finished": int(flew.sum()),
             "losses": self.losses.summary(),
             "deviation_m": dist(np.where(flew, self.deviation, np.nan)), "arrival_delay_s": dist(self.delay),
+            "not_arrived": int((flew & ~np.isfinite(self.delay)).sum()),
             "wall_s": self.wall_s, "simulated_s": self.sim_s,
             "speed_vs_real_time": self.sim_s / self.wall_s if self.wall_s > 0 else None,
             "peak_mib": self.peak_mib, "complete": self.complete, **self.stats,
@@ -147,11 +152,12 @@ def fly(plans: Sequence[np.ndarray], max_speed: np.ndarray, ids: list[str], safe
         perturbations: Perturbations = Perturbations(), rate_hz: float = 20.0,
         sample_hz: float = DEFAULT_SAMPLE_HZ, substep: float = DEFAULT_SUBSTEP,
         progress: Callable[[float, float], None] | None = None,
-        hub: Callable[[FlightBatch], HubInTheLoop] | None = None) -> Flown:
+        hub: Callable[[FlightBatch], HubInTheLoop] | None = None, quiet_hub: bool = True) -> Flown:
     """Fly ``plans`` (the policy's, per drone (m_i, 4) ENU m / s) in fast time and measure the
     flown losses of separation; deviation and delay are against ``filed`` (default the plans).
     ``hub``: makes, from the flights, the :class:`~.hub_loop.HubInTheLoop` stepped before every
-    tick (the ``hub`` policy). Interrupted (KeyboardInterrupt), it measures what was flown and says it is incomplete."""
+    tick (the ``hub`` policy; ``quiet_hub``: only its errors are logged). Interrupted
+    (KeyboardInterrupt), it measures what was flown and says it is incomplete."""
     perturbations.check()
     n = len(plans)
     max_speed = np.asarray(max_speed, dtype=float)
@@ -184,16 +190,23 @@ def fly(plans: Sequence[np.ndarray], max_speed: np.ndarray, ids: list[str], safe
                 progress(fb.t - t_first, t_last - t_first)
 
     complete = True
+    hub_log = logging.getLogger("utm4d.hub")
+    level = hub_log.level
+    if loop is not None and quiet_hub:
+        hub_log.setLevel(logging.ERROR)  # its per-conflict warnings would flood a terminal; counted in the report
     try:
         asyncio.run(run())
     except KeyboardInterrupt:
         complete = False
+    finally:
+        hub_log.setLevel(level)
     k_done = min(len(samples_t), len(samples_pos), len(samples_air))
     tracks = Tracks(np.array(samples_t[:k_done]), np.array(samples_pos[:k_done]).reshape(-1, n, 3),
                     np.array(samples_air[:k_done]).reshape(-1, n), list(ids))
     wall = time.perf_counter() - t_wall
     t_loss = time.perf_counter()
     losses = flown_losses(tracks, safety_distance)
+    losses.mark_in_plan(fb.t0, fb.t_end)  # the plans as flown (revised ones included) start and end there
     t_loss = time.perf_counter() - t_loss
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024.0  # Linux: KiB; the process's peak
     ref = list(filed) if filed is not None else list(plans)
@@ -202,7 +215,7 @@ def fly(plans: Sequence[np.ndarray], max_speed: np.ndarray, ids: list[str], safe
     if loop is not None:
         stats.update(loop.report())
     return Flown(policy, list(ids), tracks, losses, fb.finished_at.copy(), _deviation(tracks, ref),
-                 np.maximum(fb.finished_at - np.array([w[-1, 3] for w in ref]) - 5.0, 0.0), wall,
+                 fb.arrived_at - np.array([w[-1, 3] for w in ref]), wall,
                  float(fb.t - t_first), peak / 2 ** 20, stats, complete)
 
 
