@@ -258,3 +258,53 @@ def test_the_ring_in_fast_time_keeps_the_revised_schedule(ring):
         final = hub.drones[i].waypoints
         arrived = f.delay[k] + wps[k][-1, 3]  # at its last waypoint (within 1 m), plan clock s
         assert abs(arrived - final[-1, 3]) <= 1.0, (i, arrived, final[-1, 3])  # the issue's 1 s
+
+
+def test_a_drone_whose_link_drops_is_never_revised_and_the_other_gives_way():
+    """b0 (priority 0) would give way; its link goes down 10 s into the flight, before the crossing
+    (100 s in) enters the hub's 60 s horizon. A lost drone cannot hear a revision: it outranks every
+    other, stays monitored on its plan, and a0 (priority 1) is revised around it instead; the
+    flown distance stays >= delta. (In real time over WebSockets: tests/test_hub_faults.py.)"""
+    plans, ids, prio, vmax = crossing(half=1000.0)
+    f, loop = fly_hub(plans, ids, prio, vmax, faults=LinkFaults(drop_at=(("b0", 10.0),)))
+    hub = loop.hub
+    assert [e["kind"] for e in hub.events if e["drone"] == "b0"][:1] == ["lost"]
+    lost_at = next(e["time"] for e in hub.events if e["drone"] == "b0" and e["kind"] == "lost")
+    assert hub.drones["b0"].revision == 0 and hub.drones["b0"].history == []
+    assert hub.drones["a0"].revision >= 1 and hub.drones["a0"].history[0].issued_at > lost_at
+    assert f.losses.pairs == 0 and f.report()["link"]["links_dropped"] == 1
+    with pytest.raises(ValueError, match="drop_at"):
+        HubInTheLoop(plans, ids, prio, vmax, HubConfig(), LinkFaults(drop_at=(("zz", 1.0),)), start=0.0)
+
+
+def _fly_away():
+    """r was to turn north at the centre at t = 50 s; it leaves its plan there and flies straight
+    on, east, head-on into v's path (v flies west along the same line, 1 km, to the centre at
+    100 s). As planned they stay 350 m apart; as r flies they would meet at 75 s."""
+    plans = [np.array([[-500, 0, 30, 0], [0, 0, 30, 50], [0, 500, 30, 100]], dtype=float),
+             np.array([[1000, 0, 30, 0], [0, 0, 30, 100]], dtype=float)]
+    return plans, ["r", "v"], [1, 0], np.full(2, 15.0)
+
+
+def test_a_drone_that_leaves_its_plan_is_seen_off_it_and_counted():
+    plans, ids, prio, vmax = _fly_away()
+    calm, _ = fly_hub(plans, ids, prio, vmax)
+    assert calm.losses.pairs == 0 and calm.report()["hub"]["revisions_issued"] == 0  # no conflict as planned
+    f, loop = fly_hub(plans, ids, prio, vmax, faults=LinkFaults(leave_at=(("r", 50.0),)))
+    hub, rep = loop.hub, f.report()
+    seen = [e for e in hub.events if e["drone"] == "r" and e["kind"] == "non_conforming"]
+    assert seen and seen[0]["time"] - EPOCH < 53.0  # off its plan by the conformance distance within 3 s
+    assert hub.drones["r"].revision == 0  # a non-conforming drone is never revised
+    assert rep["link"]["drones_off_plan"] == 1 and loop.left_plan_at[0] == pytest.approx(50.0, abs=0.05)
+    assert rep["link"]["losses_with_off_plan_drones"]["events"] == f.losses.a.size  # every loss here is r's
+
+
+@pytest.mark.xfail(strict=True, reason="the hub estimates a non-conforming drone on its plan carried along by "
+                   "its deviation, so a fly-away heading away from its plan is predicted back on it: v is never "
+                   "revised and they meet (dead reckoning broke the beside-its-plan case; issue 27 goes on)")
+def test_the_hub_moves_the_neighbour_of_a_fly_away_in_time():
+    plans, ids, prio, vmax = _fly_away()
+    f, loop = fly_hub(plans, ids, prio, vmax, faults=LinkFaults(leave_at=(("r", 50.0),)))
+    rt = f.report()["link"]["reaction_s"]
+    assert loop.hub.drones["v"].revision >= 1 and rt["n"] == 1 and rt["p50"] < 10.0
+    assert f.losses.pairs == 0

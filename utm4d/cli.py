@@ -592,12 +592,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         raise UsageError(f"--sample: at most the follower rate ({args.rate:g} Hz), got {args.sample:g}")
     pert = sim.Perturbations(takeoff_delay=args.takeoff_delay, wind_mps=args.wind, spread=args.spread, seed=args.seed)
     faults = LinkFaults(loss=args.telemetry_loss, latency=args.latency, dropout=args.dropout,
-                        ignore=args.ignore_revisions, seed=args.seed)
+                        ignore=args.ignore_revisions, offplan=args.off_plan, seed=args.seed)
     try:
         faults.check()
     except ValueError as e:
         name = str(e).split(":")[0]
-        flag = {"loss": "--telemetry-loss", "ignore": "--ignore-revisions"}.get(name, f"--{name}")
+        flag = {"loss": "--telemetry-loss", "ignore": "--ignore-revisions", "offplan": "--off-plan"}.get(name, f"--{name}")
         raise UsageError(f"{flag}: {str(e).split(': ', 1)[1]}") from None
     hub_cfg = HubConfig(safety_distance=delta, tau=tau, **({"margin": args.margin} if args.margin is not None else {}))
     plans = scenario.plans
@@ -653,6 +653,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                   f"{_fmt(h['cycle_wall_s']['max'], '.3f')} s), {h['revisions_issued']} revisions to "
                   f"{h['drones_revised']} drones, {len(h['refused'])} refused; telemetry lost "
                   f"{lk['telemetry_lost']}/{lk['telemetry_sent']}, links dropped {lk['links_dropped']}")
+            if lk["drones_off_plan"]:
+                rt, lw = lk["reaction_s"], lk["losses_with_off_plan_drones"]
+                print(f"{'':12} {lk['drones_off_plan']} drones left their plans: {lw['events']} loss events with them "
+                      f"(closest {_fmt(lw['min_distance_m'], '.1f')} m); first revision of a neighbour after "
+                      f"{_fmt(rt['p50'], '.1f')} s (median of {rt['n']}, max {_fmt(rt['max'], '.1f')} s)")
     if interrupted:
         print("interrupted: the figures are of what was flown until then (incomplete)", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -1170,6 +1175,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hub policy: fraction of drones whose link goes down for good mid-flight (default 0)")
     p.add_argument("--ignore-revisions", type=NONNEGATIVE, default=0.0, metavar="F",
                    help="hub policy: fraction of non-conforming drones that ignore every revision (default 0)")
+    p.add_argument("--off-plan", type=NONNEGATIVE, default=0.0, metavar="F",
+                   help="hub policy: fraction of drones that leave their plan mid-flight and fly straight on, "
+                        "deaf to revisions (default 0)")
     p.add_argument("--margin", type=NONNEGATIVE, default=None, metavar="M",
                    help="hub policy: the hub's tracking margin, m (default: utm4d serve's)")
     p.add_argument("--rate", type=POSITIVE, default=20.0, metavar="HZ", help="follower rate (default 20 Hz)")

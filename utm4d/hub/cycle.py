@@ -516,9 +516,18 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
         ev = merge_events(zone_pieces(final, traffic.owner, traffic.offsets, np.full(traffic.n_plans, zones[1]), real))
         result.zone_infringements = [(active[p], real.zones[z].id, a, b) for p, z, a, b in zip(
             ev.plan.tolist(), ev.zone.tolist(), ev.t_enter.tolist(), ev.t_exit.tolist())]
-    result.continuous = _continuous_losses(final, traffic, cfg.safety_distance, cfg.tau, active)
-    if shared:
-        result.continuous = [c for c in result.continuous if decides(drones[c[0]], drones[c[1]])]
+    if cfg.mode == "continuous":
+        # what the cycle leaves below its trigger, as sent (the revisions spliced and made feasible,
+        # not the resolver's own samples), is not resolved: reported, whatever the resolver said
+        below = _continuous_losses(final, traffic, cfg.trigger_m, cfg.tau, active)
+        if shared:
+            below = [c for c in below if decides(drones[c[0]], drones[c[1]])]
+        result.unresolved = sorted(set(result.unresolved) | {(min(a, b), max(a, b)) for a, b, _, _ in below})
+        result.continuous = [c for c in below if c[3] < cfg.safety_distance]
+    else:
+        result.continuous = _continuous_losses(final, traffic, cfg.safety_distance, cfg.tau, active)
+        if shared:
+            result.continuous = [c for c in result.continuous if decides(drones[c[0]], drones[c[1]])]
     t_end = time.perf_counter()
     result.duration = t_end - t0
     result.timings = {"estimate": t_est - t0, "detect": t_detect - t_est, "resolve": t_resolve - t_detect,

@@ -47,16 +47,22 @@ class LinkFaults:
     frames lost (each independently), ``latency`` s one way (every message, both ways),
     ``dropout`` the fraction of drones whose link goes down for good at a uniformly drawn time in
     their flight, ``ignore`` the fraction of non-conforming drones that ignore every revision
-    (never apply nor ack one); ``seed``."""
+    (never apply nor ack one), ``offplan`` the fraction that leave their plan at a drawn moment
+    of their flight and fly straight on at the speed they had (a fly-away: still reporting,
+    deaf to revisions); ``seed``; ``drop_at`` and ``leave_at`` name drones whose link goes down,
+    or who leave their plan, at a given plan clock time (s): scripted faults."""
 
     loss: float = 0.0
     latency: float = 0.0
     dropout: float = 0.0
     ignore: float = 0.0
+    offplan: float = 0.0
     seed: int = 0
+    drop_at: tuple[tuple[str, float], ...] = ()  # (drone id, plan clock s): that drone's link goes down then
+    leave_at: tuple[tuple[str, float], ...] = ()  # (drone id, plan clock s): that drone leaves its plan then
 
     def check(self) -> None:
-        for name in ("loss", "dropout", "ignore"):
+        for name in ("loss", "dropout", "ignore", "offplan"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 <= v <= 1):
                 raise ValueError(f"{name}: must be a fraction in [0, 1] (got {v!r})")
@@ -108,8 +114,19 @@ class HubInTheLoop:
         rng = np.random.default_rng([faults.seed, 2727])
         self._loss_rng = np.random.default_rng([faults.seed, 2728])
         self.ignores = rng.random(self.n) < faults.ignore
+        rogue = np.random.default_rng([faults.seed, 2729])  # its own stream: adding it moves no other draw
+        self.offplan = rogue.random(self.n) < faults.offplan
+        self.offplan_fraction = rogue.random(self.n)  # where in its flight it leaves its plan
+        self.left_plan_at = np.full(self.n, np.nan)  # plan clock s it did
         self.drops = rng.random(self.n) < faults.dropout
         self.drop_fraction = rng.random(self.n)  # where in its flight a dropping link goes down
+        self.drop_time = np.full(self.n, np.inf)  # plan clock s a scripted fault takes a link down
+        self.leave_time = np.full(self.n, np.inf)  # plan clock s a scripted fault takes a drone off its plan
+        for field_name, times in (("drop_at", self.drop_time), ("leave_at", self.leave_time)):
+            for name, when in getattr(faults, field_name):
+                if name not in self.ids:
+                    raise ValueError(f"{field_name}: no drone {name!r} in the traffic")
+                times[self.ids.index(name)] = float(when)
         self.conns: list[MemoryConnection | None] = [None] * self.n
         self.state = np.zeros(self.n, dtype=np.int8)  # 0 not yet registered, 1 cleared, 2 refused, 3 link closed
         self.revision = np.zeros(self.n, dtype=np.int64)  # the revision each drone flies
@@ -164,7 +181,7 @@ class HubInTheLoop:
             if self.state[i] != 1 or fb.phase[i] == DONE:
                 continue
             self.revisions_received[i] += 1
-            if self.ignores[i]:
+            if self.ignores[i] or np.isfinite(self.left_plan_at[i]):
                 continue  # non-conforming: flies on as it likes, says nothing
             revised[i] = np.asarray(msg.waypoints, dtype=float)
             self.revision[i] = msg.revision
@@ -181,6 +198,32 @@ class HubInTheLoop:
         self.state[i] = 3
         if dropped:
             self.lost["dropped_links"] += 1
+
+    def _leave_plans(self, fb: FlightBatch, t: float) -> None:
+        """Off-plan drones whose moment has come: from where they are, straight on at their
+        velocity until their plan's end (their own change: the hub is not told)."""
+        due = np.isnan(self.left_plan_at) & (fb.phase != WAITING) & (fb.phase != DONE)
+        due &= (self.offplan & (t >= fb.t0 + self.offplan_fraction * (fb.t_end - fb.t0))) | (t >= self.leave_time)
+        away: dict[int, np.ndarray] = {}
+        for i in np.flatnonzero(due).tolist():
+            p, v = fb.vehicle.position[i], fb.vehicle.velocity[i]
+            end = max(float(fb.t_end[i]), t + 1.0)
+            away[i] = np.array([[*p, t], [*(p + v * (end - t)), end]])
+            self.left_plan_at[i] = t
+        fb.revise(away)
+
+    def reaction_times(self) -> list[float]:
+        """s from each off-plan drone leaving its plan to the first revision the hub sent another
+        drone for a conflict with it (none: it never came near enough to need one)."""
+        out = []
+        for i in np.flatnonzero(np.isfinite(self.left_plan_at)).tolist():
+            left = EPOCH + float(self.left_plan_at[i])
+            me = self.ids[i]
+            sent = [r["issued_at"] for c in self.hub.conflicts.values() if me in (c.a, c.b)
+                    for r in c.revisions if r["drone"] != me and r["issued_at"] >= left]
+            if sent:
+                out.append(min(sent) - left)
+        return out
 
     def _telemetry(self, fb: FlightBatch) -> None:
         """Every cleared drone not yet done: in the air, its measured state and lateness; before it
@@ -247,12 +290,14 @@ class HubInTheLoop:
         await self._register_due(fb, t)
         for i in np.flatnonzero((self.state == 1) & (fb.phase == DONE)).tolist():
             self._close(i)  # landed: the link closes
-        flying = (self.state == 1) & self.drops & (fb.phase != WAITING)
-        if flying.any():
-            span = fb.t_end - fb.t0
-            gone = flying & (t >= fb.t0 + self.drop_fraction * span)
-            for i in np.flatnonzero(gone).tolist():
-                self._close(i, dropped=True)
+        up = self.state == 1
+        span = fb.t_end - fb.t0
+        gone = up & (((fb.phase != WAITING) & self.drops & (t >= fb.t0 + self.drop_fraction * span))
+                     | (t >= self.drop_time))
+        for i in np.flatnonzero(gone).tolist():
+            self._close(i, dropped=True)
+        if self.offplan.any() or np.isfinite(self.leave_time).any():
+            self._leave_plans(fb, t)
         self._deliver_to_hub()
         if self._telemetry_every is None:
             self._telemetry_every = max(1, int(round(self.config.telemetry_period / fb.period)))
@@ -292,5 +337,14 @@ class HubInTheLoop:
                 "links_dropped": self.lost["dropped_links"],
                 "drones_ignoring_revisions": int(self.ignores.sum()),
                 "revisions_ignored": int(self.revisions_received[self.ignores].sum()),
+                "drones_off_plan": int(np.isfinite(self.left_plan_at).sum()),
+                "reaction_s": _spread(np.array(self.reaction_times())),
             },
         }
+
+
+def _spread(a: np.ndarray) -> dict[str, Any]:
+    """n, p50, max of some durations (s)."""
+    if not a.size:
+        return {"n": 0, "p50": None, "max": None}
+    return {"n": int(a.size), "p50": float(np.median(a)), "max": float(a.max())}

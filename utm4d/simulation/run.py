@@ -214,6 +214,11 @@ def fly(plans: Sequence[np.ndarray], max_speed: np.ndarray, ids: list[str], safe
              "perturbations": asdict(perturbations)}
     if loop is not None:
         stats.update(loop.report())
+        rogue = np.isfinite(loop.left_plan_at)
+        involved = rogue[losses.a] | rogue[losses.b]
+        stats["link"]["losses_with_off_plan_drones"] = {
+            "events": int(involved.sum()),
+            "min_distance_m": float(losses.distance[involved].min()) if involved.any() else None}
     return Flown(policy, list(ids), tracks, losses, fb.finished_at.copy(), _deviation(tracks, ref),
                  fb.arrived_at - np.array([w[-1, 3] for w in ref]), wall,
                  float(fb.t - t_first), peak / 2 ** 20, stats, complete)
