@@ -106,15 +106,15 @@ def test_a_drone_that_ignores_revisions_is_not_separated_and_is_counted():
 
 def test_without_telemetry_the_hub_does_not_revise_a_drone_it_cannot_see_move():
     """All telemetry lost: the drones are lost to the hub once their plans start (silent past
-    lost_after), and a lost drone is never revised: a crossing 100 s into the plans (beyond the
-    horizon while the hub still trusts them) is flown. With telemetry the hub resolves it."""
-    plans, ids, prio, vmax = crossing(half=1000.0)
-    f, loop = fly_hub(plans, ids, prio, vmax, faults=LinkFaults(loss=1.0))
+    lost_after), and a lost drone is never revised: a crossing 30 s into the plans (beyond the
+    20 s horizon while the hub still trusts them) is flown. With telemetry the hub resolves it."""
+    plans, ids, prio, vmax = crossing(half=300.0)
+    f, loop = fly_hub(plans, ids, prio, vmax, faults=LinkFaults(loss=1.0), horizon=20.0)
     rep = f.report()
     assert rep["link"]["telemetry_received"] == 0 and rep["link"]["telemetry_lost"] == rep["link"]["telemetry_sent"] > 0
     assert {e["drone"] for e in loop.hub.events if e["kind"] == "lost"} == {"a0", "b0"}
     assert rep["hub"]["revisions_issued"] == 0 and f.losses.pairs == 1
-    seen, _ = fly_hub(plans, ids, prio, vmax)
+    seen, _ = fly_hub(plans, ids, prio, vmax, horizon=20.0)
     assert seen.losses.pairs == 0 and seen.report()["hub"]["revisions_issued"] >= 1
 
 
@@ -261,12 +261,12 @@ def test_the_ring_in_fast_time_keeps_the_revised_schedule(ring):
 
 
 def test_a_drone_whose_link_drops_is_never_revised_and_the_other_gives_way():
-    """b0 (priority 0) would give way; its link goes down 10 s into the flight, before the crossing
-    (100 s in) enters the hub's 60 s horizon. A lost drone cannot hear a revision: it outranks every
+    """b0 (priority 0) would give way; its link goes down 5 s into the flight, before the crossing
+    (30 s in) enters the hub's horizon (20 s here). A lost drone cannot hear a revision: it outranks every
     other, stays monitored on its plan, and a0 (priority 1) is revised around it instead; the
     flown distance stays >= delta. (In real time over WebSockets: tests/test_hub_faults.py.)"""
-    plans, ids, prio, vmax = crossing(half=1000.0)
-    f, loop = fly_hub(plans, ids, prio, vmax, faults=LinkFaults(drop_at=(("b0", 10.0),)))
+    plans, ids, prio, vmax = crossing(half=300.0)  # the crossing 30 s in, beyond a 20 s horizon at the drop
+    f, loop = fly_hub(plans, ids, prio, vmax, faults=LinkFaults(drop_at=(("b0", 5.0),)), horizon=20.0)
     hub = loop.hub
     assert [e["kind"] for e in hub.events if e["drone"] == "b0"][:1] == ["lost"]
     lost_at = next(e["time"] for e in hub.events if e["drone"] == "b0" and e["kind"] == "lost")
