@@ -301,7 +301,7 @@ def test_a_drone_that_leaves_its_plan_is_seen_off_it_and_counted():
 
 @pytest.mark.xfail(strict=True, reason="the hub estimates a non-conforming drone on its plan carried along by "
                    "its deviation, so a fly-away heading away from its plan is predicted back on it: v is never "
-                   "revised and they meet (dead reckoning broke the beside-its-plan case; issue 27 goes on)")
+                   "revised and they meet (a first try at dead reckoning moved v no sooner; issue 27 goes on)")
 def test_the_hub_moves_the_neighbour_of_a_fly_away_in_time():
     plans, ids, prio, vmax = _fly_away()
     f, loop = fly_hub(plans, ids, prio, vmax, faults=LinkFaults(leave_at=(("r", 50.0),)))
