@@ -74,13 +74,13 @@ class MemoryConnection:
     """One drone's link, in memory: what the hub sends is queued for the drone (delivered
     ``latency`` s later by the simulation)."""
 
-    def __init__(self, index: int, peer: str, wire: collections.deque):
+    def __init__(self, index: int, peer: str, wire: collections.deque, clock: VirtualClock):
         self.index = index
         self.peer = peer
         self.drone_id: str | None = None
         self.closed = asyncio.Event()
         self._wire = wire  # (sent at UNIX s, drone, message), shared by every connection: FIFO
-        self.clock: VirtualClock | None = None
+        self.clock = clock
 
     def send(self, msg: Any) -> bool:
         if self.closed.is_set():
@@ -137,6 +137,7 @@ class HubInTheLoop:
         self._to_hub: collections.deque[tuple[float, int, Any]] = collections.deque()
         self._to_drone: collections.deque[tuple[float, int, Any]] = collections.deque()
         self.next_cycle: float | None = None
+        self._started = False  # the hub's time before the first flight tick has been run
         self.cycle_wall: list[float] = []  # s, each cycle on this machine (compute, apply, send)
         self.cycle_compute: list[float] = []  # s, its monitoring + deconfliction
         self.sent = {"telemetry": 0, "acks": 0}
@@ -146,8 +147,7 @@ class HubInTheLoop:
 
     # ---------------------------------------------------------------- the protocol's two ends
     async def _register(self, fb: FlightBatch, i: int) -> None:
-        conn = MemoryConnection(i, f"sim:{self.ids[i]}", self._to_drone)
-        conn.clock = self.clock
+        conn = MemoryConnection(i, f"sim:{self.ids[i]}", self._to_drone, self.clock)
         w = self.plans[i]
         body = m.PlanBody(priority=0, max_speed=float(fb.max_speed[i]), waypoints=w.tolist())
         msg = m.Register(id=self.ids[i], token=TOKEN, epoch=EPOCH, plan=body, revision=0)
@@ -284,7 +284,8 @@ class HubInTheLoop:
         """Everything the protocol does at the plan clock's next tick ``fb.t``: time, registrations,
         deliveries, telemetry, the hub's cycle when due, link closes."""
         t = fb.t
-        if self.clock.time() < EPOCH + t - 1e-9 and not self.cycle_wall:
+        if not self._started:
+            self._started = True
             await self._preroll(fb)
         self.clock.set(EPOCH + t)
         await self._register_due(fb, t)
