@@ -146,5 +146,7 @@ async def test_conflict_revises_only_the_lower_priority_drone(deployment):
     np.testing.assert_allclose(plan_lo["waypoints"], lo.plan.waypoints)
     assert plan_hi["revision"] == 0 and plan_hi["history"] == []
     every = conflicts["current"] + conflicts["past"]
-    assert len(every) == 1 and every[0]["drones"] == ["hi", "lo"]
-    assert {r["drone"] for r in every[0]["resolution"]["revisions"]} == {"lo"}
+    # one pair, one conflict; a second episode may follow (lo's tracking after a revision that keeps
+    # PX4's acceleration limits brings it under the trigger again): only ever lo revised
+    assert 1 <= len(every) <= 2 and all(c["drones"] == ["hi", "lo"] for c in every)
+    assert {r["drone"] for c in every for r in c["resolution"]["revisions"]} == {"lo"}

@@ -762,8 +762,9 @@ async def test_sigkill_mid_flight_over_mocked_px4_and_fly(tmp_path):
     flown = np.linalg.norm(p_hi - p_lo, axis=1)
     planned = np.linalg.norm(position_at(hi.waypoints, t) - position_at(lo.waypoints, t), axis=1)
     assert planned.min() < 2.5 and flown.min() >= delta, (planned.min(), flown.min())
-    for r, p in ((r_hi, hi), (r_lo, lo)):
-        assert r.metrics["finish_time"] == pytest.approx(p.waypoints[-1, 3], abs=0.5)
+    for r, p in ((r_hi, hi), (r_lo, lo)):  # each on the schedule it flew (lo's revision may end a little later)
+        assert r.metrics["finish_time"] == pytest.approx(r.waypoints[-1, 3], abs=0.5)
+        assert r.waypoints[-1, 3] <= p.waypoints[-1, 3] + 0.5 * 10.0  # a delay: at most half the horizon (10 s)
     # the journal: nothing journalled before the kill is lost; revisions monotonic
     after = journal_rows(tmp_path / "hub.sqlite")
     assert set(before[0]) <= set(after[0]) and set(before[1]) <= set(after[1])

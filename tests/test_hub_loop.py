@@ -30,7 +30,7 @@ def crossing(n_pairs: int = 1, half: float = 250.0) -> tuple[list[np.ndarray], l
     return plans, ids, prio, np.full(len(plans), 15.0)
 
 
-def fly_hub(plans, ids, prio, vmax, faults=LinkFaults(), pert=Perturbations(), **cfg):
+def fly_hub(plans, ids, prio, vmax, faults=LinkFaults(), pert=Perturbations(), entry="hover", **cfg):
     holder: list[HubInTheLoop] = []
 
     def make(fb) -> HubInTheLoop:
@@ -38,7 +38,7 @@ def fly_hub(plans, ids, prio, vmax, faults=LinkFaults(), pert=Perturbations(), *
                                    start=fb.t))
         return holder[0]
 
-    f = fly(plans, vmax, ids, DELTA, policy="hub", perturbations=pert, hub=make)
+    f = fly(plans, vmax, ids, DELTA, policy="hub", perturbations=pert, hub=make, entry=entry)
     return f, holder[0]
 
 
@@ -307,4 +307,68 @@ def test_the_hub_moves_the_neighbour_of_a_fly_away_in_time():
     f, loop = fly_hub(plans, ids, prio, vmax, faults=LinkFaults(leave_at=(("r", 50.0),)))
     rt = f.report()["link"]["reaction_s"]
     assert loop.hub.drones["v"].revision >= 1 and rt["n"] == 1 and rt["p50"] < 10.0
+    assert f.losses.pairs == 0
+
+
+def _side_by_side() -> tuple[list[np.ndarray], list[str], list[int], np.ndarray]:
+    """Two plans that start 3 m apart at the same instant and part at 2 m/s (traffic entering
+    in the air already in loss: no push can separate where both begin)."""
+    plans = [np.array([[0, 0, 30, 10], [0, 300, 30, 40]], dtype=float),
+             np.array([[3, 0, 30, 10], [63, 300, 30, 40]], dtype=float)]
+    return plans, ["a", "b"], [1, 0], np.full(2, 15.0)
+
+
+def test_traffic_entering_in_flight_is_on_its_plan_from_the_first_tick():
+    plans, ids, prio, vmax = crossing()
+    f = fly(plans, vmax, ids, DELTA, policy="filed", entry="inflight", perturbations=Perturbations(seed=2))
+    first = np.argmax(f.tracks.air[:, 0])
+    assert f.tracks.t[first] == pytest.approx(plans[0][0, 3], abs=0.5)  # no hold, no flying start before it
+    assert f.deviation.max() < 0.6  # cruising its first segment from the start (no run-up from rest)
+    assert np.nanmax(np.abs(f.delay)) < 0.5
+    hover = fly(plans, vmax, ids, DELTA, policy="filed", perturbations=Perturbations(seed=2))
+    assert hover.tracks.t[np.argmax(hover.tracks.air[:, 0])] < plans[0][0, 3] - 30  # holds and runs up first
+
+
+def test_drones_starting_in_loss_get_a_ground_hold_from_the_hub():
+    """Two drones whose plans begin 3 m apart: as filed they fly the loss; with the hub, the lower
+    priority one (on the ground, reporting in_air false, its plan not started) is held there: its
+    revision starts later from the same point, and nothing is lost in flight."""
+    plans, ids, prio, vmax = _side_by_side()
+    filed = fly(plans, vmax, ids, DELTA, policy="filed", entry="inflight")
+    assert filed.losses.pairs == 1 and float(filed.losses.distance.min()) < 4.0
+    f, loop = fly_hub(plans, ids, prio, vmax, entry="inflight")
+    assert f.losses.pairs == 0, f.report()["losses"]
+    b = loop.hub.drones["b"]
+    first = b.history[0]
+    assert first.issued_at < EPOCH + plans[1][0, 3]  # decided before it took off
+    assert b.waypoints[0, 3] > plans[1][0, 3] + 1.0  # it starts later ...
+    np.testing.assert_allclose(b.waypoints[0, :3], plans[1][0, :3], atol=1e-6)  # ... from where it takes off
+    assert loop.hub.drones["a"].revision == 0
+    air = f.tracks.air[:, 1]
+    assert f.tracks.t[np.argmax(air)] > plans[1][0, 3] + 1.0  # and it did take off later
+
+
+def test_a_drone_late_on_the_ground_waits_for_a_new_take_off_slot():
+    """Ready up to 10 s late (its plans resolved for on-time take-offs), a drone does not take off
+    into the traffic on its own: it waits on the ground for the new take-off slot the hub sends
+    (its plan from a couple of seconds after the hub's decision, resolved with the rest), then
+    flies it on time: no catch-up, nothing lost."""
+    from utm4d.hub.config import SLOT_TOLERANCE
+
+    plans, ids, prio, vmax = crossing(2)
+    pert = Perturbations(takeoff_delay=10.0, seed=3)
+    f, loop = fly_hub(plans, ids, prio, vmax, pert=pert, entry="inflight")
+    _, delay, _, _ = pert.vehicles(vmax)
+    late = np.flatnonzero(delay > SLOT_TOLERANCE + 0.5)
+    assert late.size >= 2
+    for i in late.tolist():
+        d = loop.hub.drones[ids[i]]
+        slot = float(d.waypoints[0, 3])
+        ready = plans[i][0, 3] + delay[i]
+        assert slot >= ready - SLOT_TOLERANCE  # a slot it is ready for (within the tolerance) ...
+        assert d.history[0].issued_at < EPOCH + slot  # ... sent before it
+        took_off = f.tracks.t[np.argmax(f.tracks.air[:, i])]
+        assert took_off == pytest.approx(max(slot, ready), abs=0.6)  # flown from then (tracks at 2 Hz)
+        assert f.delay[i] <= slot - plans[i][0, 3] + SLOT_TOLERANCE + 0.5  # on its new schedule: no long catch-up
+        assert f.delay[i] >= delay[i] - SLOT_TOLERANCE - 0.5  # (not back on the filed one by sprinting)
     assert f.losses.pairs == 0

@@ -617,7 +617,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             hub = lambda fb, w=flown: HubInTheLoop(w, ids, priority, max_speed, hub_cfg, faults, start=fb.t)  # noqa: E731
         with progress.bar(span, f"simulate {policy}", "s", delay=1.0) as bar:
             f = sim.fly(flown, max_speed, ids, delta, filed, policy=policy, perturbations=pert, rate_hz=args.rate,
-                        sample_hz=args.sample, progress=lambda done, total: bar.set(min(done, span)), hub=hub)
+                        sample_hz=args.sample, progress=lambda done, total: bar.set(min(done, span)), hub=hub,
+                        entry=args.entry)
         rep = {**f.report(), **extra, "safety_distance": delta, "tau": tau}
         reports.append(rep)
         if not f.complete:
@@ -653,6 +654,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                   f"{_fmt(h['cycle_wall_s']['max'], '.3f')} s), {h['revisions_issued']} revisions to "
                   f"{h['drones_revised']} drones, {len(h['refused'])} refused; telemetry lost "
                   f"{lk['telemetry_lost']}/{lk['telemetry_sent']}, links dropped {lk['links_dropped']}")
+            sl = h["takeoff_slots"]
+            if sl["drones_waited"]:
+                print(f"{'':12} {sl['drones_waited']} drones ready late waited on the ground for a new take-off slot "
+                      f"(median {_fmt(sl['wait_s']['p50'], '.1f')} s, max {_fmt(sl['wait_s']['max'], '.1f')} s); "
+                      f"{sl['never_took_off']} never got one")
             if lk["drones_off_plan"]:
                 rt, lw = lk["reaction_s"], lk["losses_with_off_plan_drones"]
                 print(f"{'':12} {lk['drones_off_plan']} drones left their plans: {lw['events']} loss events with them "
@@ -1180,6 +1186,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "deaf to revisions (default 0)")
     p.add_argument("--margin", type=NONNEGATIVE, default=None, metavar="M",
                    help="hub policy: the hub's tracking margin, m (default: utm4d serve's)")
+    p.add_argument("--entry", choices=["inflight", "hover"], default="inflight",
+                   help="inflight (default): each drone enters at its plan's start already cruising its first "
+                        "segment, and leaves past its last waypoint (traffic in the air); hover: as utm4d fly, it "
+                        "holds its first waypoint, flies a flying start (outside its plan) and hovers at the end")
     p.add_argument("--rate", type=POSITIVE, default=20.0, metavar="HZ", help="follower rate (default 20 Hz)")
     p.add_argument("--sample", type=POSITIVE, default=2.0, metavar="HZ",
                    help="tracks recorded at this rate, the losses' input (default 2 Hz)")

@@ -109,8 +109,11 @@ class TrajectoryBatch:
                  int_limit: float = 1.5, pos_gain: tuple[float, float] = (0.95, 1.0), acceleration: bool = True,
                  rate_hz: float = 20.0, samples: int = 9, k_pos: float = 1.0, int_zone: float = 0.5,
                  drift_window: float = 0.5, drift_limit: float = 0.5, drift_gate: float = math.inf,
-                 start_acc: float = 1.5):
+                 start_acc: float = 1.5, inflight: np.ndarray | bool = False):
         n = self.n = len(plans)
+        # drones that enter flying their first segment (a fast-time simulation's traffic already in
+        # the air): no flying start, the plan extended backwards at its first segment's velocity
+        self.inflight = np.broadcast_to(np.asarray(inflight, dtype=bool), (n,)).copy()
         self.smooth, self.spacing = bool(smooth), float(spacing)
         self.max_speed = np.broadcast_to(np.asarray(max_speed, dtype=float), (n,)).copy()
         if (self.max_speed <= 0).any():
@@ -150,11 +153,12 @@ class TrajectoryBatch:
         d = wp1[:, :3] - wp0[:, :3]
         n = np.linalg.norm(d, axis=1)
         dt = wp1[:, 3] - wp0[:, 3]
-        moving = (n >= 1e-6) & (dt > 0) & (self.start_acc > 0)
+        inflight = self.inflight[rows]
+        moving = (n >= 1e-6) & (dt > 0) & ((self.start_acc > 0) | inflight)
         v = np.where(moving, np.minimum(n / np.where(dt > 0, dt, 1.0), self.max_speed[rows]), 0.0)
         u = np.where(moving[:, None], d / np.where(n > 0, n, 1.0)[:, None], 0.0)
-        t_run = np.where(moving, v / (self.start_acc if self.start_acc > 0 else 1.0), 0.0)
-        return u, v, t_run
+        t_run = np.where(moving & ~inflight, v / (self.start_acc if self.start_acc > 0 else 1.0), 0.0)
+        return u, v, t_run  # t_run 0 with v > 0: flown in at speed
 
     def set_plans(self, revised: dict[int, np.ndarray]) -> None:
         """New plans for some drones mid-flight. One revised before its flight reached its first
@@ -180,13 +184,14 @@ class TrajectoryBatch:
         back-off, wait and run-up."""
         _, v, t_run = self.start
         fly = 0.5 * v * t_run / BACK_OFF_SPEED + START_WAIT + t_run + 0.5 * self.window + self.lead
-        return np.where(v > 0, fly, PRESTART_HOLD)
+        return np.where(self.inflight, 0.0, np.where(v > 0, fly, PRESTART_HOLD))
 
     # ---------------------------------------------------------------- reference
     def raw_position(self, ts: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """The positions to track (m, k, 3) at times ``ts`` (m, k) s, before smoothing: each plan
         from t0 on; before t0 a flying start (back off along the first segment, wait, run up at
-        ``start_acc`` so as to pass the first waypoint at t0 at the scheduled speed)."""
+        ``start_acc`` so as to pass the first waypoint at t0 at the scheduled speed); a drone that
+        enters in flight, its first segment extended backwards."""
         out = self.curves.position_at_time(ts, rows)
         u, v, t_run = self.start
         c0 = self.curves.t0[rows]
@@ -201,7 +206,8 @@ class TrajectoryBatch:
         tau = tsub - (c0 - tr)  # s into the run-up
         x = np.where(tau >= 0, -back + 0.5 * self.start_acc * np.minimum(np.maximum(tau, 0.0), tr) ** 2, -back)
         t_mb = c0 - tr - START_WAIT - tsub  # > 0: still moving back from the waypoint
-        x = np.where(t_mb > 0, -back * np.minimum(np.maximum(1.0 - t_mb / t_back, 0.0), 1.0), x)
+        x = np.where(t_mb > 0, -back * np.minimum(np.maximum(1.0 - t_mb / np.where(t_back > 0, t_back, 1.0), 0.0), 1.0), x)
+        x = np.where(tr > 0, x, vr * (tsub - c0))  # in flight: on the line, at speed
         p0 = self.curves.points[self.curves.first[r]]
         out[sub] = np.where((tsub < c0)[..., None], p0[:, None, :] + x[..., None] * u[r][:, None, :], out[sub])
         return out

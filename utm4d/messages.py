@@ -105,6 +105,9 @@ class Telemetry(_Msg):
     schedule_offset: Annotated[float, Field(allow_inf_nan=False, ge=-MAX_PLAN_TIME, le=MAX_PLAN_TIME)] = 0.0  # s
     revision: Revision = 0  # plan revision in use
     id: DroneId | None = None  # optional; if given it must be the registered id
+    # False: on the ground (or not yet in the airspace). Before its plan starts such a drone is
+    # predicted on its plan only (not where it waits), and the hub may hold it there (start later)
+    in_air: bool = True
 
 
 class Ack(_Msg):

@@ -276,6 +276,38 @@ class VehicleBatch:
         return (self._vel + self._vbias + self._gnss_v).T
 
     # ---------------------------------------------------------------- commands and stepping
+    def enter(self, rows: np.ndarray, position: np.ndarray, velocity: np.ndarray,
+              feedforward: np.ndarray | None = None) -> None:
+        """Drones ``rows`` (m,) at ``position`` (m, 3) ENU m in steady flight at ``velocity`` (m, 3) ENU
+        m/s from now on, under an acceleration feed-forward ``feedforward`` (m, 3) m/s^2 (default 0;
+        the integrator holds the rest of the thrust against the drag) (a fast-time
+        simulation's traffic entering in the air): velocity, its estimate history and the
+        controller's integrator, acceleration and its setpoint as after a long cruise at it
+        (thrust against the drag of the mean air speed), and a velocity command in force for the
+        past dead time (not the hold they were under)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        if rows.size == 0:
+            return
+        v = np.asarray(velocity, dtype=float).reshape(-1, 3).T  # (3, m)
+        self._pos[:, rows] = np.asarray(position, dtype=float).reshape(-1, 3).T
+        a = self._k_drag[rows] * (v - self._wind_mean[:, rows])
+        self._vel[:, rows] = v
+        self._vdot[:, rows] = 0.0
+        for arr in (self._acc_sp, self._acc):
+            arr[:, rows] = a
+        ff = 0.0 if feedforward is None else np.asarray(feedforward, dtype=float).reshape(-1, 3).T
+        self._vel_int[:, rows] = a - ff
+        self._vhist.data["ve"][:, :, rows] = v + self._vbias[:, rows]
+        self._vhist.data["vdot"][:, :, rows] = 0.0
+        d = self._cmds.data
+        d["v"][:, :, rows] = v
+        d["has_v"][:, rows] = True
+        d["p"][:, :, rows] = np.nan
+        d["a"][:, :, rows] = 0.0
+        d["off"][:, rows] = True
+        self._holding[rows] = False
+        self._force = None
+
     def command(self, velocity_sp: np.ndarray | None = None, position_sp: np.ndarray | None = None,
                 acceleration_sp: np.ndarray | None = None, offboard: np.ndarray | bool | None = None,
                 hold: np.ndarray | None = None) -> None:

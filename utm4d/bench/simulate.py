@@ -2,7 +2,8 @@
 
 Random straight-line traffic at the paper's density (4 UAVs / km^2, cruise 10 m/s, max 20 m/s,
 its random phase and climbs), every drone airborne for the whole ``horizon`` (300 s), flown by
-the batch flight core (20 Hz trajectory follower, PX4-like vehicles at 100 Hz, tracks at 2 Hz).
+the batch flight core (20 Hz trajectory follower, PX4-like vehicles at 100 Hz, tracks at 2 Hz), each
+drone entering at its plan's start already cruising (``--entry inflight``, as ``utm4d simulate``).
 The paper's box starts at the ground (z in [0, H]); flown by vehicles that have a ground, its
 lowest plans would skim it, so the battery lifts every plan by FLOOR m and gives the hub that
 floor (its ``min_altitude``).
@@ -36,6 +37,7 @@ HORIZON = 300.0  # s of traffic
 CHILD_BUDGET = 1800.0  # s of wall time per sample
 FLOOR = 20.0  # m the paper's box is lifted by (and the hub's floor)
 NOMINAL = dict(takeoff_delay=10.0, wind_mps=5.0, spread=0.2)  # the nominal perturbations
+ENTRY = "inflight"  # the traffic is in the air: each drone enters cruising at its plan's start (utm4d simulate's default)
 
 
 def _scenario(n: int, width: float, horizon: float, seed: int, tau: float) -> Scenario:
@@ -63,7 +65,7 @@ def _task(part: str, policy: str, n: int, width: float, horizon: float, seed: in
         cfg = HubConfig(safety_distance=delta, tau=tau, min_altitude=FLOOR)
         prio = [p.priority for p in scenario.plans]
         hub = lambda fb: HubInTheLoop(flown, ids, prio, vmax, cfg, LinkFaults(seed=seed), start=fb.t)  # noqa: E731
-    f = fly(flown, vmax, ids, delta, filed, policy=policy, perturbations=pert, hub=hub)
+    f = fly(flown, vmax, ids, delta, filed, policy=policy, perturbations=pert, hub=hub, entry=ENTRY)
     rep = f.report()
     lo = rep["losses"]
     out = {"wall_s": rep["wall_s"], "simulated_s": rep["simulated_s"], "speed_vs_real_time": rep["speed_vs_real_time"],
@@ -71,19 +73,22 @@ def _task(part: str, policy: str, n: int, width: float, horizon: float, seed: in
            "loss_events": lo["events"], "loss_pairs": lo["pairs"], "losses_per_flight_hour": lo["per_flight_hour"],
            "min_distance_m": lo["min_distance_m"], "in_plan": lo["in_plan"], "outside_plans": lo["outside_plans"],
            "deviation_p95_m": rep["deviation_m"]["p95"], "arrival_delay_p95_s": rep["arrival_delay_s"]["p95"],
-           "resolve_s": extra.get("resolve_s"), "left_unresolved": extra.get("left_unresolved")}
+           "resolve_s": extra.get("resolve_s"), "left_unresolved": extra.get("left_unresolved"),
+           "drones_finished": rep["drones_finished"], "entry": ENTRY}
     if "hub" in rep:
         h = rep["hub"]
         out.update(hub_cycles=h["cycles"], hub_cycle_p50_s=h["cycle_wall_s"]["p50"],
                    hub_cycle_max_s=h["cycle_wall_s"]["max"], revisions=h["revisions_issued"],
                    drones_revised=h["drones_revised"], revisions_per_drone_max=h["revisions_per_drone"]["max"],
-                   telemetry_received=rep["link"]["telemetry_received"])
+                   telemetry_received=rep["link"]["telemetry_received"],
+                   slot_waits=h["takeoff_slots"]["drones_waited"], never_took_off=h["takeoff_slots"]["never_took_off"])
     return out
 
 
 SUMMARY_KEYS = ("wall_s", "simulated_s", "speed_vs_real_time", "peak_mib", "flight_hours", "loss_events",
                 "losses_per_flight_hour", "min_distance_m", "deviation_p95_m", "arrival_delay_p95_s",
-                "hub_cycle_p50_s", "hub_cycle_max_s", "revisions", "drones_revised")
+                "hub_cycle_p50_s", "hub_cycle_max_s", "revisions", "drones_revised", "drones_finished", "slot_waits",
+                "never_took_off")
 
 
 def run(cfg: BatteryConfig, progress) -> tuple[list[dict], dict]:
@@ -105,7 +110,7 @@ def run(cfg: BatteryConfig, progress) -> tuple[list[dict], dict]:
             summary[f"{part}_per_flight_hour"] = _median(s[part]["per_flight_hour"] for s in done)
             summary[f"{part}_min_m"] = _median(s[part]["min_distance_m"] for s in done if s[part]["min_distance_m"] is not None)
         out.append({**pt, "samples": samples, "summary": summary})
-    return out, {"rate_hz": 20.0, "physics_step_s": 0.01, "sample_hz": 2.0, "floor_m": FLOOR,
+    return out, {"rate_hz": 20.0, "physics_step_s": 0.01, "sample_hz": 2.0, "floor_m": FLOOR, "entry": ENTRY,
                  "safety_perturbations": NOMINAL, "child_budget_s": CHILD_BUDGET}
 
 

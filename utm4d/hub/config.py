@@ -20,6 +20,8 @@ DEFAULT_TELEMETRY_PERIOD = 0.5  # s, >= 2 Hz
 # speed a drone accepts in a revision, relative to its max_speed (drones built before 2026-12-24 took
 # 5 % over; the hub now sends revisions within max_speed itself: utm4d.kinematics)
 SPEED_SLACK = 1.05
+SLOT_TOLERANCE = 1.0  # s late on the ground past which a drone waits for a new take-off slot
+SLOT_LEAD = 2.0  # s from the hub's decision to the take-off of a new slot
 DEFAULT_RETENTION = 300.0  # s a drone that left (landed, disconnected) stays in the hub's memory
 DEFAULT_CONFLICTS_KEPT = 10_000  # closed conflict records kept in memory (all of them are journalled)
 DEFAULT_MAX_DECLARED_PRIORITY = 0  # cap on a drone's own priority when the authority gives none

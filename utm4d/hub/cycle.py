@@ -15,7 +15,7 @@ from typing import Mapping
 
 import numpy as np
 
-from ..deconfliction import grid_detector, resolve_continuous, resolve_geometric
+from ..deconfliction import PX4_DYNAMICS, grid_detector, resolve_continuous, resolve_geometric
 from ..deconfliction.zones import ZoneStage
 from ..kinematics import DynamicLimits, Infeasible, make_feasible
 from ..monitoring import detect_continuous
@@ -285,6 +285,8 @@ class DroneSnapshot:
     owned: bool = True  # this cycle may revise it (False: another monitor's drone, seen in the halo)
     rank: int | None = None  # the priority the resolver ranks it at; None: priority (unheard: above all)
     px4_limits: Mapping[str, float] | None = None  # its own PX4 limits (the authority's), over the hub's
+    grounded: bool = False  # on the ground and its plan not started: it may start later (a ground hold)
+    reslot: bool = False  # late on the ground: ``waypoints`` is its plan moved to a new take-off slot, sent
 
     def effective_rank(self) -> int:
         if self.rank is not None:
@@ -363,30 +365,48 @@ def frozen_samples(traffic: Traffic, now: float, freeze: float, movable: np.ndar
     return (t <= boundary[traffic.owner] + _SAME_TIME) | ~movable[traffic.owner]
 
 
-def _resolve(traffic: Traffic, cfg: HubConfig, frozen: np.ndarray, zones: ZoneStage | None = None):
+def _resolve(traffic: Traffic, cfg: HubConfig, frozen: np.ndarray, zones: ZoneStage | None = None,
+             pinned: np.ndarray | None = None, may_start_later: np.ndarray | bool = False):
     """The hub's one call into the resolver (:mod:`utm4d.deconfliction`), at delta + margin.
 
     Continuous mode (the default): the chain of :func:`resolve_continuous` with the hysteresis
     (triggered below delta + margin - clearance, pushed to delta + margin + clearance). Revisions
     may also slow a plan down after its freeze window (the speed/time stage; spliced by
     :func:`splice_revision`); an estimate's first sample is the drone now (frozen) and its last the
-    horizon, not a landing, so no end is pinned, and no plan starts later (its first sample after
-    the freeze window is frozen as the boundary). ``zones`` (continuous mode): the plans also kept
+    horizon, not a landing, so no end is pinned, and no plan in the air starts later (its first
+    sample after the freeze window is frozen as the boundary); ``may_start_later`` (P,) the plans of
+    drones still on the ground, which may (a ground hold), their take-off point ``pinned``. ``zones`` (continuous mode): the plans also kept
     out of the active prohibited zones. The structure stages (altitude layers, pad sequencing:
     :mod:`utm4d.deconfliction.flows`, :mod:`~utm4d.deconfliction.pads`) are strategic, for plans
     before take-off (``utm4d resolve``), not for an estimate over the next minute: off here. The
     resolver stops at ``cycle_budget`` s (the cycle's deadline), what is left waits for the next cycle.
-    Its pushes are held to max_speed only (``dynamics=None``): each drone's revision is then made
-    feasible for that drone's own PX4 limits by :func:`splice_revision` (from where it is and how
-    fast it moves); ramping the pushes here as well cost the ring a second revision of ring0 and
-    2.09 m of tracking error against 0.67 m (mocked PX4, 2026-12-25).
+    Its pushes keep to PX4's default climb, descent, acceleration and jerk limits
+    (``PX4_DYNAMICS``), and each drone's revision is then made feasible for its own limits by
+    :func:`splice_revision` (from where it is and how fast it moves). Pushes held to max_speed
+    only were made feasible after the fact by slowing them down, which undid the separation they
+    made: in fast time (500 drones at the paper's density, seed 21, no perturbation, 2026-12-25)
+    they left 2 flown loss events (closest 37.4 m), a p95 path deviation of 107 m and flights
+    lasting twice as many cycles, against 0, 48 m and on time. Separation before smoothness: when
+    the limited pushes leave pairs unresolved (a conflict found late, tight geometry), the pushes
+    held to max_speed only are tried too and the answer leaving fewer unresolved is taken (the
+    feasible one on a tie).
     """
     common = dict(cell=cfg.cell, direction=cfg.direction, max_iterations=cfg.max_iterations, frozen=frozen,
                   margin=cfg.margin, altitude_limits=(cfg.min_altitude, cfg.max_altitude))
     if cfg.mode == "continuous":
-        return resolve_continuous(traffic, cfg.safety_distance, cfg.tau, **common, clearance=cfg.clearance_m,
-                                  trigger=cfg.trigger_m, pin_ends=False, may_start_later=False, zones=zones,
-                                  layers=0, pads=False, budget=cfg.cycle_budget_s, dynamics=None)
+        t0 = time.perf_counter()
+        # a delay past half the horizon only moves the conflict out of sight (two drones held
+        # 41 s in the air and meeting again after it, seen in tests/test_hub.py): at most that
+        kw = dict(clearance=cfg.clearance_m, trigger=cfg.trigger_m, pin_ends=False, may_start_later=may_start_later,
+                  pinned=pinned, zones=zones, layers=0, pads=False, max_delay=0.5 * cfg.horizon)
+        res = resolve_continuous(traffic, cfg.safety_distance, cfg.tau, **common, **kw, budget=cfg.cycle_budget_s,
+                                 dynamics=PX4_DYNAMICS)
+        left = cfg.cycle_budget_s - (time.perf_counter() - t0) if cfg.cycle_budget_s is not None else None
+        if res.unresolved and (left is None or left > 0):
+            rough = resolve_continuous(traffic, cfg.safety_distance, cfg.tau, **common, **kw, budget=left, dynamics=None)
+            if len(rough.unresolved) < len(res.unresolved):
+                res = rough
+        return res
     separation = cfg.safety_distance + cfg.margin
     return resolve_geometric(traffic, cfg.safety_distance, cfg.tau, **common,
                              detector=grid_detector(traffic, separation, cfg.tau, cfg.cell))
@@ -455,11 +475,21 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
             [traffic.plan_points(p) for p in cluster])
         movable = np.array([drones[active[p]].movable and drones[active[p]].owned for p in cluster])
         frozen = frozen_samples(sub, now, cfg.freeze_s, movable)
-        # a plan's last waypoint inside the horizon is where it lands (a pad, a customer): never moved
+        # a drone still on the ground may start later (a ground hold): the freeze window is for a
+        # drone in flight (a change it must have time to hear and fly), so none of its plan is
+        # frozen, and its take-off point keeps its place
+        first = sub.offsets[:-1]
+        hold = (np.array([drones[active[p]].grounded for p in cluster]) & movable & (cfg.mode == "continuous"))
+        frozen[hold[sub.owner]] = False
+        pinned = np.zeros(frozen.shape, dtype=bool)
+        pinned[first[hold]] = True
+        # a plan's last waypoint inside the horizon is where it lands (a pad, a customer): never
+        # moved, but it may be reached later (two plans ending near each other at once)
         ends = np.array([float(drones[active[p]].waypoints[-1, 3]) + drones[active[p]].schedule_offset for p in cluster])
         last = sub.offsets[1:] - 1
-        frozen[last[sub.points[last, 3] >= ends - _SAME_TIME]] = True
-        res = _resolve(sub, cfg, frozen, _zone_stage(zones, sub.n_plans, cfg) if zones is not None else None)
+        pinned[last[sub.points[last, 3] >= ends - _SAME_TIME]] = True
+        res = _resolve(sub, cfg, frozen, _zone_stage(zones, sub.n_plans, cfg) if zones is not None else None,
+                       pinned=pinned, may_start_later=hold)
         t_resolve = time.perf_counter()
         moved = np.asarray(res.moved, dtype=bool) & ~frozen
         final = traffic.points.copy()
@@ -483,9 +513,12 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
             k = active[p]
             d = drones[k]
             # The plan itself plus the resolution's displacements (not the position-anchored
-            # estimate), so the revised span joins the rest of the plan without a jump.
+            # estimate), so the revised span joins the rest of the plan without a jump. A drone held
+            # on the ground gets a new take-off time: its lateness so far is in it (the revised
+            # plan starts when the resolution has it start, not that late again).
+            later = res.points[sl, 3] - est[k][:, 3] + (d.schedule_offset if hold[q] else 0.0)
             splices[k] = (d.waypoints, est[k][:, 3] - d.schedule_offset, res.points[sl, :3] - est[k][:, :3],
-                          moved[sl], cfg.tau, res.points[sl, 3] - est[k][:, 3], d.max_speed, d.px4_limits)
+                          moved[sl], cfg.tau, later, d.max_speed, d.px4_limits)
             result.revised[k], why = _feasible_splice(splices[k], cfg, smooth=True)
             if why:  # sent all the same: a revision that separates beats none (reported)
                 result.over_limits.append((k, why))
@@ -493,6 +526,9 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
         result.resolved_drones = len(cluster)
         result.zone_unresolved = [(active[cluster[sub.ids.index(u.plan)]], u.zone, u.reason)
                                   for u in res.unresolved if u.zone]
+    for k in active:  # new take-off slots are sent, moved by the resolution or not
+        if drones[k].reslot and k not in result.revised:
+            result.revised[k] = drones[k].waypoints.copy()
     # judged on what is sent: the estimates of the revised plans as spliced and made feasible (not
     # the resolver's own samples), with the plans of the drones left as they are
     if result.revised:
@@ -587,10 +623,12 @@ def within_speed(wp: np.ndarray, max_speed: float, t_from: float) -> np.ndarray:
 
 def _sent_traffic(drones: list[DroneSnapshot], revised: dict[int, np.ndarray], est: list[np.ndarray],
                   active: list[int], traffic: Traffic, now: float, cfg: HubConfig) -> tuple[Traffic, np.ndarray]:
-    """The cycle's traffic with each revised drone estimated on the plan it is sent."""
+    """The cycle's traffic with each revised drone estimated on the plan it is sent (a drone held on
+    the ground on time for its new take-off: its lateness is in the plan)."""
     keys = sorted(revised)
-    sent = dict(zip(keys, estimate_all([replace(drones[k], waypoints=revised[k]) for k in keys],
-                                       now, cfg.horizon, cfg.tau)))
+    held = cfg.mode == "continuous"
+    sent = dict(zip(keys, estimate_all([replace(drones[k], waypoints=revised[k], schedule_offset=(
+        0.0 if held and drones[k].grounded else drones[k].schedule_offset)) for k in keys], now, cfg.horizon, cfg.tau)))
     out = Traffic.from_arrays(traffic.ids, traffic.priority, traffic.max_speed, [sent.get(k, est[k]) for k in active])
     return out, out.points
 

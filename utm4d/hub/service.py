@@ -30,7 +30,7 @@ from ..clock import WALL, Clock
 from ..monitoring import cell_size
 from ..plans import Origin, Plan, PlanError, position_at, validate_waypoints
 from .auth import Authority, Grant, TokenStore, grant
-from .config import HubConfig
+from .config import SLOT_LEAD, SLOT_TOLERANCE, HubConfig
 from .cycle import CycleResult, DroneSnapshot, monitoring_cycle
 from .frames import enu_to_frame
 from .journal import Journal
@@ -421,8 +421,10 @@ class Hub:
         pos = np.array(msg.position, dtype=float)
         if d.origin is not None and self.origin is not None and d.origin != self.origin:
             pos = enu_to_frame(pos[None], d.origin, self.origin)[0]
-        d.sample = Sample(t, pos, np.array(msg.velocity, dtype=float), float(msg.schedule_offset), msg.revision)
+        d.sample = Sample(t, pos, np.array(msg.velocity, dtype=float), float(msg.schedule_offset), msg.revision,
+                          msg.in_air)
         d.telemetry_count += 1
+        d.flown = d.flown or msg.in_air
         if self.journal is not None:
             self.journal.record_telemetry(d.id, msg.time, msg.position, msg.velocity, msg.schedule_offset, msg.revision)
         return None
@@ -533,10 +535,23 @@ class Hub:
             anchor = None
             offset = 0.0
             waypoints = d.hub_waypoints
+            grounded = reslot = False
             if s is not None and fresh:
                 dt = min(max(now - s.time, 0.0), self.config.tau)
                 anchor = s.position + s.velocity * dt
                 offset = s.schedule_offset
+                # on the ground, not yet flown, its plan not over: waiting to take off. Predicted on
+                # its plan only, and it may be held there (a ground hold) rather than met where it waits
+                grounded = not s.in_air and not d.flown and now < float(waypoints[-1, 3]) + offset
+                if grounded:
+                    anchor = None
+                    if offset > SLOT_TOLERANCE and self.config.mode == "continuous":
+                        # late on the ground: a new take-off slot (its plan from now + SLOT_LEAD s,
+                        # resolved with the rest this cycle) rather than a take-off into conflicts
+                        # it was separated from on time, then a catch-up at max speed
+                        waypoints = waypoints.copy()
+                        waypoints[:, 3] += now + SLOT_LEAD - float(waypoints[0, 3])
+                        offset, reslot = 0.0, True
             elif s is not None:
                 offset = s.schedule_offset
             if not d.conforming and d.deviation is not None and fresh:
@@ -546,7 +561,7 @@ class Hub:
             movable = d.conn is not None and not d.lost and d.conforming
             owned, rank = self._ownership(d, movable)
             snaps.append(DroneSnapshot(d.id, d.priority, d.max_speed, waypoints, offset, anchor, movable, owned, rank,
-                                       px4_limits=d.px4_limits))
+                                       px4_limits=d.px4_limits, grounded=grounded, reslot=reslot))
         return snaps
 
     def _ownership(self, d: Drone, movable: bool) -> tuple[bool, int | None]:

@@ -22,6 +22,7 @@ class Sample:
     velocity: np.ndarray  # (3,) m/s
     schedule_offset: float  # s
     revision: int
+    in_air: bool = True  # False: on the ground (or not yet in the airspace)
 
 
 @dataclass
@@ -50,6 +51,7 @@ class Drone:
     history: list[RevisionRecord] = field(default_factory=list)
     reason: dict[str, Any] | None = None
     telemetry_count: int = 0
+    flown: bool = False  # it has reported being in the air (a drone on the ground since landed is not waiting)
     lost: bool = False  # silent for more than lost_after, or link gone (set by the monitoring cycle)
     conforming: bool = True  # within conformance_distance / conformance_offset of its plan
     deviation: np.ndarray | None = None  # (3,) hub frame m: reported minus planned position (last check)

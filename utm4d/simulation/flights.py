@@ -5,7 +5,10 @@ the default ``trajectory`` follower's batch law :class:`utm4d.follower_batch.Tra
 every drone appears holding its first waypoint ``hold`` s before its follower starts (as ``utm4d
 fly`` does after arriving there), its follower flies its own prestart (a flying start) and then
 the plan, and it is done once the plan is over, ``settle`` s have passed and it has arrived (or
-``MAX_OVERTIME`` s later). Ticks lie on the plan clock's grid, t = k / rate_hz, as in ``utm4d
+``MAX_OVERTIME`` s later). Or (``entry="inflight"``, ``utm4d simulate``'s traffic already in the
+air, as a fast-time simulator creates it) every drone enters at its plan's start (or late by its
+take-off delay) at its first waypoint, already cruising along its first segment, and leaves once
+past its last waypoint: no hold, flying start or settling outside the plans. Ticks lie on the plan clock's grid, t = k / rate_hz, as in ``utm4d
 fly``: drones sharing a clock sample together. Positions are the vehicles' true ENU m.
 """
 
@@ -33,6 +36,7 @@ MIN_TIMING_SPEED = 0.5  # m/s: a plan slower than this tells nothing of lateness
 PRESTART_HOLD = 4.0  # s each drone holds its first waypoint before its follower starts (as utm4d fly)
 
 WAITING, HOLDING, FLYING, DONE = 0, 1, 2, 3  # phases
+ENTRIES = ("hover", "inflight")  # how a drone enters: holding its first waypoint, or already flying
 
 
 @dataclass
@@ -66,7 +70,8 @@ class FlightBatch:
     ``wind_dir_deg``, ``noise_m`` (each scalar or (n,)), ``seed``, ``vehicle`` ("px4" or "ideal"),
     ``max_substep`` (s, the physics step), ``noise_period`` (s; None: the random processes at every
     substep, as the one-drone model; see :mod:`utm4d.vehicle_batch`); ``hold`` (s, or (n,)) each
-    drone holds its first waypoint before its follower starts. ``log``: keep every drone's full log (``utm4d track``);
+    drone holds its first waypoint before its follower starts; ``entry`` "hover" (that hold and a
+    flying start, as ``utm4d fly``) or "inflight" (see above). ``log``: keep every drone's full log (``utm4d track``);
     else the caller samples :attr:`position` as it goes."""
 
     def __init__(self, plans: Sequence[np.ndarray], max_speed: np.ndarray | float, *,
@@ -75,9 +80,18 @@ class FlightBatch:
                  wind_dir_deg: Any = None, noise_m: Any = 0.0, seed: int | None = 0, vehicle: str = "px4",
                  hold: Any = PRESTART_HOLD, settle: float = SETTLE_TIME, start_delay: Any = 0.0,
                  max_substep: float | None = None, noise_period: float | None = None, log: bool = False,
-                 **follower_kw: Any):
+                 entry: str = "hover", **follower_kw: Any):
         if vehicle not in ("px4", "ideal"):
             raise ValueError(f"unknown vehicle {vehicle!r} (px4 or ideal)")
+        if entry not in ENTRIES:
+            raise ValueError(f"unknown entry {entry!r} ({' or '.join(ENTRIES)})")
+        self.entry = entry
+        inflight = entry == "inflight"
+        if inflight:
+            if follower != "trajectory":
+                raise ValueError("entry inflight needs the trajectory follower")
+            hold, settle = 0.0, 0.0
+            follower_kw = {**follower_kw, "inflight": True}
         if not rate_hz > 0:
             raise ValueError("rate_hz must be positive")
         self.plans = [np.asarray(w, dtype=float) for w in plans]
@@ -164,6 +178,14 @@ class FlightBatch:
         for i, w in revised.items():
             w = np.asarray(w, dtype=float)
             self.plans[i] = w
+            if self.phase[i] == WAITING:  # not yet there: it will appear at the revised plan's start,
+                self.hold_at[i] = w[0, :3]  # and (entering in flight) then, a ground hold moving it
+                if self.entry == "inflight":
+                    t0 = float(w[0, 3])
+                    self.k_fly[i] = max(self.k_fly[i], int(math.ceil(t0 / self.period - 1e-9)))
+                    self.k_hold[i] = self.k_fly[i]
+                    self.k_main[i] = max(int(math.ceil(t0 / self.period - 1e-9)), self.k_fly[i])
+                    self.t0[i] = t0
             self._goal[i] = w[-1, :3]
             self._leg[i] = _last_leg(w)
             # a revision may end later (a delay): the settling and the overtime move with its end
@@ -201,7 +223,14 @@ class FlightBatch:
         k, t, n = self.k, self.t, self.n
         phase = self.phase
         phase[(phase == WAITING) & (self.k_hold <= k)] = HOLDING
-        phase[(phase == HOLDING) & (self.k_fly <= k)] = FLYING
+        starting = (phase == HOLDING) & (self.k_fly <= k)
+        phase[starting] = FLYING
+        if self.entry == "inflight" and starting.any():
+            rows = np.flatnonzero(starting)
+            u, v, _ = self.law.start
+            vel = u[rows] * v[rows][:, None]
+            ff = self.law.drag[rows][:, None] * vel if self.law.acceleration else None  # as the law will send
+            self.vehicle.enter(rows, self.hold_at[rows], vel, ff)
         fly = np.flatnonzero(phase == FLYING)
         v_sp = np.full((n, 3), np.nan)  # NaN rows: no velocity setpoint (a position hold)
         p_sp = self.hold_at.copy()

@@ -32,7 +32,7 @@ from .. import messages as m
 from ..clock import VirtualClock
 from ..hub import protocol
 from ..hub.auth import TokenStore
-from ..hub.config import HubConfig
+from ..hub.config import SLOT_TOLERANCE, HubConfig
 from ..hub.service import Hub
 from .flights import DONE, WAITING, FlightBatch
 
@@ -144,6 +144,8 @@ class HubInTheLoop:
         self.lost = {"telemetry": 0, "dropped_links": 0}
         self.refused: dict[str, str] = {}
         self._telemetry_every: int | None = None
+        self.slot_wait = np.zeros(self.n)  # s each drone waited on the ground for a new take-off slot
+        self.no_slot = np.zeros(self.n, dtype=bool)  # drones that never got one (never took off)
 
     # ---------------------------------------------------------------- the protocol's two ends
     async def _register(self, fb: FlightBatch, i: int) -> None:
@@ -225,29 +227,32 @@ class HubInTheLoop:
                 out.append(min(sent) - left)
         return out
 
-    def _telemetry(self, fb: FlightBatch) -> None:
+    def _telemetry(self, fb: FlightBatch, t: float) -> None:
         """Every cleared drone not yet done: in the air, its measured state and lateness; before it
         appears (on its way to its first waypoint), that waypoint, at rest, late by the time past
         its plan's start (so the hub knows of a late take-off as soon as it is late)."""
         rows = np.flatnonzero((self.state == 1) & (fb.phase != DONE))
         if rows.size == 0:
             return
-        t = fb.t
-        p = fb.vehicle.measured_position()[rows]
-        v = fb.vehicle.measured_velocity()[rows]
-        late = fb.lateness(t, p, rows)
         waiting = fb.phase[rows] == WAITING
-        if waiting.any():
-            p[waiting] = fb.hold_at[rows[waiting]]
-            v[waiting] = 0.0
-            late[waiting] = np.maximum(t - fb.t0[rows[waiting]], 0.0)
+        p = fb.hold_at[rows]
+        v = np.zeros((rows.size, 3))
+        late = np.maximum(t - fb.t0[rows], 0.0)
+        there = np.flatnonzero(~waiting)
+        if there.size:
+            r = rows[there]
+            p[there] = fb.vehicle.measured_position()[r]
+            v[there] = fb.vehicle.measured_velocity()[r]
+            late[there] = fb.lateness(t, p[there], r)
         keep = self._loss_rng.random(rows.size) >= self.faults.loss
         self.lost["telemetry"] += int((~keep).sum())
         stamp = self.clock.time()
         wire = self._to_hub
-        for i, pj, vj, lj, rj in zip(rows[keep].tolist(), p[keep].tolist(), v[keep].tolist(), late[keep].tolist(),
-                                     self.revision[rows[keep]].tolist()):
-            wire.append((stamp, i, m.Telemetry(time=stamp, position=pj, velocity=vj, schedule_offset=lj, revision=rj)))
+        air = ~waiting  # not yet there: not in the airspace (as a drone on the ground says)
+        for i, pj, vj, lj, rj, aj in zip(rows[keep].tolist(), p[keep].tolist(), v[keep].tolist(), late[keep].tolist(),
+                                         self.revision[rows[keep]].tolist(), air[keep].tolist()):
+            wire.append((stamp, i, m.Telemetry(time=stamp, position=pj, velocity=vj, schedule_offset=lj, revision=rj,
+                                               in_air=aj)))
         self.sent["telemetry"] += int(rows.size)
 
     # ---------------------------------------------------------------- one step, before each tick
@@ -269,16 +274,21 @@ class HubInTheLoop:
         self.next_cycle += self.config.tau
 
     async def _preroll(self, fb: FlightBatch) -> None:
-        """Before the first flight tick: the plans filed, the hub's cycles every tau on them."""
+        """Before the first flight tick: the plans filed, the hub's cycles every tau on them, the
+        drones waiting (not yet in the air) reporting and taking the revisions as they come."""
         end = EPOCH + fb.t
+        period = self.config.telemetry_period
         t = self.clock.time()
         while t < end - 1e-9:
             self.clock.set(t)
             await self._register_due(fb, t - EPOCH)
+            self._deliver_to_hub()
+            self._telemetry(fb, t - EPOCH)
+            self._deliver_to_hub()
             if self.next_cycle is not None and t >= self.next_cycle - 1e-9:
                 await self._cycle()
-            t = min(self.next_cycle, end) if self.next_cycle is not None else end
-        self._deliver_to_drones(fb)
+            self._deliver_to_drones(fb)
+            t = min(t + period, end)
 
     async def step(self, fb: FlightBatch) -> None:
         """Everything the protocol does at the plan clock's next tick ``fb.t``: time, registrations,
@@ -303,11 +313,29 @@ class HubInTheLoop:
         if self._telemetry_every is None:
             self._telemetry_every = max(1, int(round(self.config.telemetry_period / fb.period)))
         if fb.k % self._telemetry_every == 0:
-            self._telemetry(fb)
+            self._telemetry(fb, t)
             self._deliver_to_hub()  # zero latency: the sample is there for a cycle at this instant
         if self.next_cycle is not None and self.clock.time() >= self.next_cycle - 1e-9:
             await self._cycle()
         self._deliver_to_drones(fb)
+        self._wait_for_slots(fb, t)
+
+    def _wait_for_slots(self, fb: FlightBatch, t: float) -> None:
+        """Drones entering in flight that are ready more than SLOT_TOLERANCE s after their plan's
+        start do not take off on their own: they wait on the ground for the new take-off slot the
+        hub sends (a revision whose plan starts later); one the hub never re-slots (its link gone)
+        never takes off."""
+        if fb.entry != "inflight":
+            return
+        wait = (self.state != 0) & (fb.phase == WAITING) & (fb.k_fly <= fb.k) & (t - fb.t0 > SLOT_TOLERANCE)
+        if not wait.any():
+            return
+        fb.k_fly[wait] = fb.k + 1
+        fb.k_hold[wait] = fb.k + 1
+        self.slot_wait[wait] += fb.period
+        stuck = wait & (fb.k >= fb.k_last)
+        self.no_slot |= stuck
+        fb.cancel(np.flatnonzero(stuck))
 
     def report(self) -> dict[str, Any]:
         """Revisions, refusals, messages and the hub's cycle times."""
@@ -328,6 +356,9 @@ class HubInTheLoop:
                 "refused": self.refused,
                 "bad_messages": hub.bad_messages,
                 "conflicts_recorded": hub.conflicts.next_id - 1,
+                "takeoff_slots": {"drones_waited": int((self.slot_wait > 0).sum()),
+                                  "wait_s": _spread(self.slot_wait[self.slot_wait > 0]),
+                                  "never_took_off": int(self.no_slot.sum())},
             },
             "link": {
                 "latency_s": self.faults.latency,

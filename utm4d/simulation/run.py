@@ -152,11 +152,13 @@ def fly(plans: Sequence[np.ndarray], max_speed: np.ndarray, ids: list[str], safe
         perturbations: Perturbations = Perturbations(), rate_hz: float = 20.0,
         sample_hz: float = DEFAULT_SAMPLE_HZ, substep: float = DEFAULT_SUBSTEP,
         progress: Callable[[float, float], None] | None = None,
-        hub: Callable[[FlightBatch], HubInTheLoop] | None = None, quiet_hub: bool = True) -> Flown:
+        hub: Callable[[FlightBatch], HubInTheLoop] | None = None, quiet_hub: bool = True,
+        entry: str = "hover") -> Flown:
     """Fly ``plans`` (the policy's, per drone (m_i, 4) ENU m / s) in fast time and measure the
     flown losses of separation; deviation and delay are against ``filed`` (default the plans).
     ``hub``: makes, from the flights, the :class:`~.hub_loop.HubInTheLoop` stepped before every
-    tick (the ``hub`` policy; ``quiet_hub``: only its errors are logged). Interrupted
+    tick (the ``hub`` policy; ``quiet_hub``: only its errors are logged); ``entry``: how drones
+    enter (:class:`~.flights.FlightBatch`: "hover" as utm4d fly, "inflight" cruising). Interrupted
     (KeyboardInterrupt), it measures what was flown and says it is incomplete."""
     perturbations.check()
     n = len(plans)
@@ -166,7 +168,7 @@ def fly(plans: Sequence[np.ndarray], max_speed: np.ndarray, ids: list[str], safe
     t_wall = time.perf_counter()
     fb = FlightBatch(plans, max_speed, rate_hz=rate_hz, params=params, wind_mps=wind, wind_dir_deg=heading,
                      seed=perturbations.seed, start_delay=delay, max_substep=substep, drag=drag,
-                     noise_period=NOISE_PERIOD)
+                     noise_period=NOISE_PERIOD, entry=entry)
     loop = hub(fb) if hub is not None else None
     every = max(1, int(round(rate_hz / sample_hz)))
     t_first = fb.t
@@ -210,7 +212,7 @@ def fly(plans: Sequence[np.ndarray], max_speed: np.ndarray, ids: list[str], safe
     t_loss = time.perf_counter() - t_loss
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024.0  # Linux: KiB; the process's peak
     ref = list(filed) if filed is not None else list(plans)
-    stats = {"rate_hz": rate_hz, "sample_hz": sample_hz, "substep_s": substep, "losses_s": t_loss,
+    stats = {"entry": entry, "rate_hz": rate_hz, "sample_hz": sample_hz, "substep_s": substep, "losses_s": t_loss,
              "perturbations": asdict(perturbations)}
     if loop is not None:
         stats.update(loop.report())
