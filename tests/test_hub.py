@@ -885,3 +885,19 @@ def test_within_speed_slows_only_the_segments_over_max_speed_after_the_splice():
     seg = np.diff(out, axis=0)
     assert (np.linalg.norm(seg[2:, :3], axis=1) / seg[2:, 3] <= 20.0 * (1 + 1e-6)).all()
     assert within_speed(wp, 40.0, 0.0) is wp  # nothing over: unchanged
+
+
+def test_a_new_take_off_slot_left_in_conflict_is_sent_and_reported_not_a_crash():
+    """A drone late on the ground gets a new take-off slot; here another (unheard, so above every
+    rank) hovers over its take-off point for the whole horizon, so no hold the hub may give it
+    clears it. The cycle used to raise KeyError there (the slot has no splice to fall back on);
+    now the slot is sent and the pair reported unresolved."""
+    from utm4d.hub import DroneSnapshot, monitoring_cycle
+
+    cfg = HubConfig(safety_distance=DELTA, tau=TAU, horizon=20.0, margin=MARGIN)
+    hover = np.array([[0.0, 0.0, 10.0, -5.0], [0.0, 0.0, 10.0, 60.0]])
+    late = np.array([[0.0, 0.0, 10.0, 2.0], [60.0, 0.0, 10.0, 14.0]])  # its slot: from now + 2 s
+    snaps = [DroneSnapshot("h", 1, 6.0, hover, 0.0, np.array([0.0, 0.0, 10.0]), False),
+             DroneSnapshot("g", 0, 6.0, late, 0.0, None, True, grounded=True, reslot=True)]
+    res = monitoring_cycle(snaps, 0.0, cfg)
+    assert 1 in res.revised and (0, 1) in res.unresolved

@@ -138,7 +138,7 @@ def test_the_simulate_battery_has_a_speed_and_a_safety_part_on_its_own_seeds():
     from utm4d.bench.simulate import table_rows
 
     cfg = make_config("simulate", quick=True)
-    assert cfg.seed == 21  # not the seed the hub policy was looked into with (11)
+    assert cfg.seed == 31  # not the seeds the hub policy was looked into with (11, 21)
     speed = [(p["policy"], p["n_uavs"]) for p in cfg.points if p["part"] == "speed"]
     safety = [(p["density_multiple"], p["policy"]) for p in cfg.points if p["part"] == "safety"]
     assert ("filed", 100) in speed and ("hub", 100) in speed

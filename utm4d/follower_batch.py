@@ -24,6 +24,7 @@ from .generator import DEFAULT_SPACING, densify
 PRESTART_HOLD = 2.0  # s held at the first waypoint before t0 without a flying start
 BACK_OFF_SPEED = 1.0  # m/s, the flying start's move back along the first segment
 START_WAIT = 1.0  # s held at the back-off point before the run-up
+HINT_STEPS = 3  # pieces a hinted lookup walks forward before it falls back to the full search
 
 
 def bounded(v: np.ndarray, limit: float | np.ndarray) -> np.ndarray:
@@ -75,20 +76,35 @@ class Curves:
     def __len__(self) -> int:
         return len(self.waypoints)
 
-    def piece(self, t: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def piece(self, t: np.ndarray, rows: np.ndarray, lo: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Index i (m, ...) of the piece [i, i + 1] holding each time ``t`` (m, ...) s of drones
-        ``rows`` (m,), and the time clamped to the plan."""
+        ``rows`` (m,), and the time clamped to the plan. ``lo`` (m,): a piece at or before the answer
+        (that of an earlier time of the same drone): the answer is walked to from it, at most
+        HINT_STEPS pieces (a follower's window spans one or two), instead of searched for."""
         sh = (-1,) + (1,) * (np.ndim(t) - 1)
         t0, t1 = self.t0[rows].reshape(sh), self.t_end[rows].reshape(sh)
         tq = np.minimum(np.maximum(t, t0), t1)
+        first, top = self.first[rows].reshape(sh), self.last[rows].reshape(sh) - 1
+        if lo is not None:
+            i = np.broadcast_to(np.minimum(np.maximum(lo.reshape(sh), first), top), tq.shape)
+            i = np.where(self.time[i] > tq, first, i)  # not at or before it after all: from the start
+            for _ in range(HINT_STEPS):
+                nxt = np.minimum(i + 1, top)
+                step = (nxt > i) & (self.time[nxt] <= tq)
+                if not step.any():
+                    return i, tq
+                i = np.where(step, nxt, i)
+            nxt = np.minimum(i + 1, top)
+            if not ((nxt > i) & (self.time[nxt] <= tq)).any():
+                return i, tq
         key = (tq - self._base) + rows.reshape(sh) * self._span
         i = np.searchsorted(self._keys, key, side="right") - 1
-        return np.minimum(np.maximum(i, self.first[rows].reshape(sh)), self.last[rows].reshape(sh) - 1), tq
+        return np.minimum(np.maximum(i, first), top), tq
 
-    def position_at_time(self, t: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    def position_at_time(self, t: np.ndarray, rows: np.ndarray, lo: np.ndarray | None = None) -> np.ndarray:
         """Scheduled positions (m, k, 3) ENU m of drones ``rows`` (m,) at times ``t`` (m, k) s,
-        each clamped to its plan."""
-        i, tq = self.piece(t, rows)
+        each clamped to its plan (``lo``: see :meth:`piece`)."""
+        i, tq = self.piece(t, rows, lo)
         ta, tb = self.time[i], self.time[i + 1]
         dt = tb - ta
         w = np.where(dt > 0, (tq - ta) / np.where(dt > 0, dt, 1.0), 1.0)
@@ -144,6 +160,7 @@ class TrajectoryBatch:
         self._hist_ok = np.zeros((n, k), dtype=bool)
         self._hist_i = 0
         self.start = self._flying_start(np.arange(n))  # (u (n, 3), v (n,), t_run (n,))
+        self._hint = self.curves.first.copy()  # per drone, the piece of its last window's start
 
     # ---------------------------------------------------------------- plans
     def _flying_start(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -169,8 +186,12 @@ class TrajectoryBatch:
         plans = list(self.curves.waypoints)
         for i, w in revised.items():
             plans[i] = w
+        old = self.curves
         self.curves = Curves(plans, self.smooth, self.spacing)
         rows = np.array(sorted(revised), dtype=np.int64)
+        c = self.curves  # the hints move with the plans' places in the arrays; a new plan's from its start
+        self._hint = c.first + np.minimum(self._hint - old.first, c.last - c.first - 1)
+        self._hint[rows] = c.first[rows]
         u, v, t_run = self._flying_start(rows)
         started = ~np.isnan(self.last_time[rows]) & (self.last_time[rows] >= self.curves.t0[rows] - START_WAIT)
         su, sv, st = self.start
@@ -187,12 +208,12 @@ class TrajectoryBatch:
         return np.where(self.inflight, 0.0, np.where(v > 0, fly, PRESTART_HOLD))
 
     # ---------------------------------------------------------------- reference
-    def raw_position(self, ts: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    def raw_position(self, ts: np.ndarray, rows: np.ndarray, lo: np.ndarray | None = None) -> np.ndarray:
         """The positions to track (m, k, 3) at times ``ts`` (m, k) s, before smoothing: each plan
         from t0 on; before t0 a flying start (back off along the first segment, wait, run up at
         ``start_acc`` so as to pass the first waypoint at t0 at the scheduled speed); a drone that
         enters in flight, its first segment extended backwards."""
-        out = self.curves.position_at_time(ts, rows)
+        out = self.curves.position_at_time(ts, rows, lo)
         u, v, t_run = self.start
         c0 = self.curves.t0[rows]
         pre = (v[rows] > 0) & (ts.min(axis=1) < c0)  # drones flying their start now
@@ -248,8 +269,9 @@ class TrajectoryBatch:
             p_ref, v_ref, a_ref = self.reference(t + lead, rows)
             return p_ref, v_ref, a_ref, self.reference(t, rows)[0]
         c = self.curves
-        i_lo, _ = c.piece(np.full(m, t - w / 2), rows)
-        i_hi, _ = c.piece(np.full(m, t + lead + w / 2), rows)
+        i_lo, _ = c.piece(np.full(m, t - w / 2), rows, self._hint[rows])  # (the plan clock only moves on)
+        self._hint[rows] = i_lo
+        i_hi, _ = c.piece(np.full(m, t + lead + w / 2), rows, i_lo)
         straight = ((i_lo == i_hi) & (t - w / 2 >= c.t0[rows]) & (t + lead + w / 2 <= c.t_end[rows]))
         p_ref, v_ref, a_ref, p_now = (np.empty((m, 3)) for _ in range(4))
         if straight.any():
@@ -265,7 +287,7 @@ class TrajectoryBatch:
             s = np.flatnonzero(~straight)
             k = self._u.shape[0] + 2
             both = np.concatenate([self._window_times(t + lead), self._window_times(t)])
-            pts = self.raw_position(np.broadcast_to(both, (s.shape[0], 2 * k)), rows[s])
+            pts = self.raw_position(np.broadcast_to(both, (s.shape[0], 2 * k)), rows[s], i_lo[s])
             p_ref[s], v_ref[s], a_ref[s] = self._smooth(pts[:, :k])
             p_now[s] = self._smooth(pts[:, k:])[0]
         return p_ref, v_ref, a_ref, p_now

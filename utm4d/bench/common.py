@@ -80,7 +80,7 @@ SIMULATE_N = (500, 2000, 10_000)
 SIMULATE_HUB_N = (500, 2000)  # the hub in the loop at these sizes too (10 000: ~15 min, by hand)
 SIMULATE_SAFETY_N = 500  # drones of the safety part, at each density multiple and policy
 SIMULATE_SAFETY_DENSITIES = (1, 4, 16)
-SIMULATE_SEED = 21  # first seed of the simulate battery (the cases looked into while building: seed 11)
+SIMULATE_SEED = 31  # first seed of the simulate battery (the cases looked into while building: seeds 11 and 21)
 SIMULATE_HORIZON = 300.0  # s of traffic (issue 27: 2 000 drones, 300 s)
 STRUCTURED_SEED = 100  # the structured generators were developed on seeds 0-3: report on others
 

@@ -538,7 +538,7 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
         # its acceleration over PX4's limits reported
         lost, n_lost = _problems(traffic, final, cfg, active, zones)
         rough, why_rough = {}, {}
-        for k in sorted(lost & set(result.revised) - {k for k, _ in result.over_limits}):
+        for k in sorted(lost & set(splices) - {k for k, _ in result.over_limits}):  # (a new slot alone: no splice)
             rough[k], why_rough[k] = _feasible_splice(splices[k], cfg, smooth=False)
         if rough:
             trial = {**result.revised, **rough}
