@@ -466,6 +466,7 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
     result = CycleResult(now, traffic.points.shape[0], events, {}, {}, 0, 0, [], 0.0)
     t_resolve = t_detect
     final = traffic.points
+    splices: dict[int, tuple] = {}  # per revised drone, what its revision was spliced from
     if events or in_zone:
         plan_of = {k: p for p, k in enumerate(active)}
         cluster = _neighbourhood({plan_of[e.a] for e in events} | {plan_of[e.b] for e in events} | in_zone, near)
@@ -505,7 +506,6 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
                 and (not shared or decides(drones[index[u.plan]], drones[index[u.other]]))
             }
         )
-        splices = {}
         for q, p in enumerate(cluster):
             sl = slice(sub.offsets[q], sub.offsets[q + 1])
             if not moved[sl].any():
