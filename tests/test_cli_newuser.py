@@ -409,9 +409,12 @@ def test_fleet_status_phases_time_error_and_nearest_drone():
     assert text.startswith("[t= +12.00 s]")
     assert "uav0 following time err -0.04 s nearest uav1 9.0 m" in text
     assert "uav1 following time err +0.02 s nearest uav0 9.0 m" in text
-    fleet.event("uav0", "plan revised: 8 waypoints, ends at 37.5 s")
+    fleet.event("uav0", "plan revised: 8 waypoints, ends at 45 s")
     assert "rev 1" in fleet.text(now=1013.0)
-    assert "uav0 holding at the end" in fleet.text(now=1040.0)  # past its last waypoint: no time error
+    # a revision's own end (not the plan as filed: the PX4 ring showed a drone 'holding at the end' 36 s
+    # before its revised end)
+    assert "uav0 following" in fleet.text(now=1040.0) and "uav0 holding" not in fleet.text(now=1040.0)
+    assert "uav0 holding at the end" in fleet.text(now=1046.0)  # past its last waypoint: no time error
     fleet.event("uav0", "hold; landing")
     t = fleet.text(now=1041.0)
     assert "uav0 landing 0 s" in t and "nearest" not in t.split("|")[0]
@@ -467,8 +470,13 @@ def test_demo_status_line_and_serve_prints_the_summary_before_holding(monkeypatc
         return result
 
     monkeypatch.setattr(demo, "run_demo", fake_run_demo)
-    assert main(["demo", "--scenario", "1", "--status-every", "0.2", "--serve"]) == 0
-    out = capsys.readouterr().out
+    # the synthetic run's uav0 and uav2 come 4 m apart: a flown loss, where scenario 1's hub was to
+    # keep them apart, fails the run and says so (scenario 3 shows one on purpose: exit 0)
+    assert main(["demo", "--scenario", "1", "--status-every", "0.2", "--serve"]) == 1
+    out, err = capsys.readouterr()
+    assert "utm4d demo: flown loss of separation: uav0-uav2 4.00 m < delta 10 m at t=5.0 s" in err
+    assert main(["demo", "--scenario", "3", "--status-every", "0.2"]) == 0
+    assert "flown loss" not in capsys.readouterr().err
     assert "[t=  +0.50 s] an event" in out
     assert re.search(r"\[t= *\+\d+\.\d+ s\] uav0 following time err -0.03 s nearest uav1 50.0 m \| uav1 following", out), out
     table = out.index("pair ")

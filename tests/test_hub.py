@@ -854,8 +854,11 @@ async def test_fly_with_hub_swaps_the_plan_mid_flight(tmp_path):
           f"{planned.min():.2f} m, flown {flown.min():.2f} m (delta {delta:g} m); finish hi "
           f"{r_hi.metrics['finish_time']:.2f} s, lo {r_lo.metrics['finish_time']:.2f} s (schedule {t_end:g} s)")
     assert planned.min() < 2.5 and flown.min() >= delta, (planned.min(), flown.min())
-    for r, p in ((r_hi, hi), (r_lo, lo)):
-        assert r.metrics["finish_time"] == pytest.approx(p.waypoints[-1, 3], abs=0.5)
+    # on the schedule each flew: the plan as filed for hi, as revised for lo; the revision ends lo at
+    # most 1 s later (what its splice adds keeps 10 % of max speed to catch up: 0.5 s here)
+    for r in (r_hi, r_lo):
+        assert r.metrics["finish_time"] == pytest.approx(r.waypoints[-1, 3], abs=0.5)
+    assert hi.waypoints[-1, 3] == r_hi.waypoints[-1, 3] and r_lo.waypoints[-1, 3] <= lo.waypoints[-1, 3] + 1.0
 
 
 def test_a_drone_reporting_before_its_plan_starts_is_predicted_on_its_way_to_its_start():

@@ -250,8 +250,9 @@ def test_the_ring_in_fast_time_through_the_hub(ring):
         assert _space_error(f.tracks.t, f.tracks.pos[:, k], f.tracks.air[:, k], final) <= cfg.margin, i
 
 
-@pytest.mark.xfail(strict=True, reason="issue 25: the hub's revisions ask ~99.6 % of max speed, leaving no "
-                   "headroom to catch up: ring0 reaches its last waypoint 2.5 s after its revised time")
+@pytest.mark.xfail(strict=True, reason="issue 25: what the hub's splices add keeps REVISION_SPEED_HEADROOM under "
+                   "max speed (7 of 8 drones now within 0.23 s of their revised time; ring0 was 2.5 s late at 99.6 %), "
+                   "but ring1's last revision needs all of it to stay separated (slowed, it reopened a loss): 1.06 s")
 def test_the_ring_in_fast_time_keeps_the_revised_schedule(ring):
     f, hub, wps, ids, _ = ring
     for k, i in enumerate(ids):

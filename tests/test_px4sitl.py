@@ -109,7 +109,9 @@ def test_revision_transient_judges_a_flight_against_the_revision_it_flew():
     np.testing.assert_array_equal(rev[kept], base[kept])
     assert np.abs(rev[:, 1]).max() == pytest.approx(rt.PUSH)
     fig = rt.figures(simulate(base, rt.MAX_SPEED, swap=(10.0, rev), seed=0), rev, change)
-    assert 0.0 < fig["steady_max_m"] < fig["peak_m"] < 1.5 and fig["manoeuvre_s"] == pytest.approx(20.0)
+    # the manoeuvre: 3 tau aside and back (20 s), its diagonals (4.72 m/s) slowed to 90 % of the 5 m/s
+    # max speed by the splice's headroom: 0.48 s more
+    assert 0.0 < fig["steady_max_m"] < fig["peak_m"] < 1.5 and fig["manoeuvre_s"] == pytest.approx(20.48, abs=0.01)
     assert fig["min_speed"] > 3.0
     # against the plan it did not fly (the unrevised one) the same flight is 12.5 m off
     assert rt.figures(simulate(base, rt.MAX_SPEED, swap=(10.0, rev), seed=0), base, change)["peak_m"] > 10.0

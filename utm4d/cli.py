@@ -1025,7 +1025,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     """``utm4d demo``: hub + mocked PX4s + flights in one process, the paper's in-flight tests (``utm4d.demo``).
 
     Live lines (stdout; stderr with ``--json``), then the table or one JSON object. Exit 0 when every
-    drone completed its plan, 1 otherwise, 2 bad option, 130 after Ctrl-C (the drones land first).
+    drone completed its plan and (scenarios 1, 2, 4) no pair came closer than delta in flight, 1
+    otherwise, 2 bad option, 130 after Ctrl-C (the drones land first).
     """
     from . import demo
 

@@ -723,4 +723,10 @@ def cli_demo(args: Any) -> int:
     if interrupted:
         return 130
     ok = all(d.status == "completed" for d in result.drones)
-    return 0 if ok else 1
+    # a flown loss where the hub was to keep the drones apart fails the run (scenario 3 shows one on
+    # purpose: its hub only monitors after the first revision)
+    losses = [] if SCENARIOS[args.scenario].resolve_once else [p for p in result.pairs if p.below]
+    for p in losses:
+        print(f"utm4d demo: flown loss of separation: {p.a}-{p.b} {p.min_distance:.2f} m < delta "
+              f"{p.safety_distance:g} m at t={p.t_min:.1f} s", file=sys.stderr)
+    return 0 if ok and not losses else 1

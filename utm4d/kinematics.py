@@ -69,12 +69,17 @@ class DynamicLimits:
     min_segment: float = MIN_SEGMENT  # s
     max_climb: float = PX4_MPC_Z_VEL_MAX_UP  # m/s
     max_descent: float = PX4_MPC_Z_VEL_MAX_DN  # m/s
+    # fraction of max_speed a push may ask of a segment it lengthens (a segment already faster keeps
+    # its own speed); below 1 the rest is the follower's to catch up a lag with (the hub: 0.9)
+    speed_headroom: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("max_speed", "max_acc_hor", "max_acc_up", "max_acc_down", "max_jerk", "max_climb", "max_descent"):
             v = getattr(self, name)
             if not (v > 0 and (math.isfinite(v) or name != "max_speed")):  # inf: no limit (not max_speed)
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if not (0.0 < self.speed_headroom <= 1.0):
+            raise ValueError(f"speed_headroom must be in (0, 1], got {self.speed_headroom!r}")
         if not (math.isfinite(self.min_segment) and self.min_segment >= 0):
             raise ValueError(f"min_segment must be a non-negative number of s, got {self.min_segment!r}")
 
@@ -221,19 +226,23 @@ def _inherited_knots(wp: np.ndarray, excess: np.ndarray, reference: np.ndarray, 
 def _merge_slivers(wp: np.ndarray, t_from: float, min_segment: float, keep: np.ndarray) -> np.ndarray:
     """Drop knots after ``t_from`` that bound a segment shorter than ``min_segment`` s (never the
     last knot, a knot at or before ``t_from``, or one marked ``keep``); of two droppable knots the
-    later goes, one at a time, the shortest segment first."""
+    later goes, one at a time, the shortest segment first. A kept knot right after a fixed one that
+    is not kept goes too (a plan knot 0.5 s after the freeze boundary's sample, where a retimed
+    plan's knots left the tau grid): only two kept knots make a short segment the plan's own."""
     wp = wp.copy()
     keep = keep.copy()
     while wp.shape[0] > 2:
         dt = np.diff(wp[:, 3])
         t = wp[:, 3]
-        can = (t > t_from + _EPS) & ~keep
-        can[-1] = False
-        bad = (dt < min_segment - _EPS) & (can[:-1] | can[1:])
+        after = t > t_from + _EPS
+        after[-1] = False
+        can = after & ~keep
+        boxed = ~can[:-1] & ~can[1:] & ~keep[:-1] & ~after[:-1] & after[1:]  # fixed sample, kept knot
+        bad = (dt < min_segment - _EPS) & (can[:-1] | can[1:] | boxed)
         if not bad.any():
             break
         k = int(np.flatnonzero(bad)[np.argmin(dt[bad])])
-        drop = k + 1 if can[k + 1] else k
+        drop = k + 1 if (can[k + 1] or boxed[k]) else k
         wp = np.delete(wp, drop, axis=0)
         keep = np.delete(keep, drop)
     return wp
@@ -245,7 +254,8 @@ def _retime(wp: np.ndarray, t_from: float, lim: DynamicLimits, reference: np.nda
     segment's shortest duration) (never early). Headroom (a drone asked for exactly its limit has
     nothing left to correct an error with: on PX4 SITL a descent at MPC_Z_VEL_MAX_DN, then a
     catch-up at max_speed, left it 7.6 m behind to the plan's end): a segment the revision made
-    (not the ``reference``'s own) climbs or descends at most :data:`HEADROOM` of the limit, and a
+    (not the ``reference``'s own) climbs or descends at most :data:`HEADROOM` of the limit and flies
+    at most ``lim.speed_headroom`` of max_speed, and a
     segment that catches a delay up flies at most :data:`HEADROOM` of max_speed (or as fast as it
     was)."""
     t = wp[:, 3]
@@ -255,7 +265,7 @@ def _retime(wp: np.ndarray, t_from: float, lim: DynamicLimits, reference: np.nda
     own = (_inherited_speed(wp, np.diff(t), reference, lim) if reference is not None
            else np.zeros(t.shape[0] - 1, dtype=bool))
     dt = np.diff(t)
-    d_lim = lim.min_durations(wp, vertical=np.where(own, 1.0, HEADROOM))
+    d_lim = lim.min_durations(wp, speed=np.where(own, 1.0, lim.speed_headroom), vertical=np.where(own, 1.0, HEADROOM))
     d_catch = np.minimum(dt, lim.min_durations(wp, speed=HEADROOM, vertical=HEADROOM))
     # and no catch-up squeezes a segment under min_segment (one already shorter keeps its length)
     d_min = np.maximum.reduce([d_lim, d_catch, np.minimum(dt, lim.min_segment)])

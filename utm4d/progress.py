@@ -19,6 +19,7 @@ import asyncio
 import contextlib
 import math
 import os
+import re
 import shutil
 import sys
 import threading
@@ -160,6 +161,7 @@ async def ticker(line: StatusLine, text: Callable[[], str | None]) -> Any:
 # Flights
 
 # utm4d.flight event text (prefix) -> phase shown
+_REVISED_END = re.compile(r"ends at ([-+0-9.eE]+) s")
 _PHASES = (
     ("armed", "taking off"),
     ("took off", "climbing"),
@@ -202,6 +204,9 @@ class FlightStatus:
                 break
         if text.startswith("plan revised"):
             self.revisions += 1
+            end = _REVISED_END.search(text)  # the flight's "plan revised: N waypoints, ends at T s"
+            if end:
+                self.t_end = float(end.group(1))
         if self.phase in ("landed", "landing?"):
             self.done = True
 

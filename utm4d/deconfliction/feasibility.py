@@ -182,7 +182,8 @@ def apply_feasible(
     dt = np.where(same, t[1:] - t[:-1], 1.0)
     orig = traffic.points[R, :3]
     v_orig = np.linalg.norm(np.diff(orig, axis=0), axis=1) / dt
-    limit = np.maximum(traffic.max_speed[own[:-1]] * (1 + SPEED_TOLERANCE), v_orig)
+    headroom = dynamics.speed_headroom if dynamics is not None else 1.0
+    limit = np.maximum(traffic.max_speed[own[:-1]] * headroom * (1 + SPEED_TOLERANCE), v_orig)
     base = points[R, :3]
     fixed = frozen[R]
     if z_limits is not None:

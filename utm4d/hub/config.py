@@ -20,6 +20,14 @@ DEFAULT_TELEMETRY_PERIOD = 0.5  # s, >= 2 Hz
 # speed a drone accepts in a revision, relative to its max_speed (drones built before 2026-12-24 took
 # 5 % over; the hub now sends revisions within max_speed itself: utm4d.kinematics)
 SPEED_SLACK = 1.05
+# fraction of max_speed a segment the hub's splice makes (the return to the plan after the resolver's
+# horizon, a retimed knot) may ask: a drone under a revision is often already behind (a take-off, a
+# stall of its offboard loop) and its follower is capped at max_speed, so a revision asking all of it
+# is never caught up. The ring (issue 25, 2026-12-25): its returns asked 5.07-5.48 m/s of a 5 m/s
+# drone, slowed to exactly 5.00; on eight real PX4 ring4 ended 1.9 s behind and 2.9 m off its path
+# at its last turn when the machine kept up, 7.3-10.4 m when it stalled for 1.7 s. A revision that
+# would no longer separate its drones slowed to this is sent at max_speed (hub/cycle.py)
+REVISION_SPEED_HEADROOM = 0.9
 SLOT_TOLERANCE = 1.0  # s late on the ground past which a drone waits for a new take-off slot
 SLOT_LEAD = 2.0  # s from the hub's decision to the take-off of a new slot
 DEFAULT_RETENTION = 300.0  # s a drone that left (landed, disconnected) stays in the hub's memory
@@ -85,9 +93,11 @@ class HubConfig:
     def dynamic_limits(self, max_speed: float, px4: Mapping[str, float] | None = None) -> DynamicLimits:
         """What a revision may ask of a drone of this max_speed (m/s): PX4's limits (utm4d.kinematics),
         the hub's ``px4_limits`` and then the drone's own ``px4`` (the authority's tokens file) over
-        PX4's defaults; no segment shorter than a second, or than tau where the plans are sampled faster."""
+        PX4's defaults; no segment shorter than a second, or than tau where the plans are sampled faster;
+        a segment the revision makes within REVISION_SPEED_HEADROOM of max_speed."""
         params = {**self.px4_limits, **dict(px4 or {})}
-        return replace(DynamicLimits.from_px4_params(max_speed, params), min_segment=min(MIN_SEGMENT, self.tau))
+        return replace(DynamicLimits.from_px4_params(max_speed, params), min_segment=min(MIN_SEGMENT, self.tau),
+                       speed_headroom=REVISION_SPEED_HEADROOM)
 
     @property
     def cycle_budget_s(self) -> float:

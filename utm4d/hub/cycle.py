@@ -21,7 +21,7 @@ from ..kinematics import DynamicLimits, Infeasible, make_feasible
 from ..monitoring import detect_continuous
 from ..plans import MIN_LAST_STEP, SPEED_TOLERANCE, Traffic, position_at
 from ..zones import PROHIBITED, ZoneIndex, merge_events, zone_pieces
-from .config import HubConfig
+from .config import REVISION_SPEED_HEADROOM, HubConfig
 
 _UNHEARD_PRIORITY = 2**62  # effective priority of a drone that cannot receive revisions
 REACH = 3.0  # separations: plans closer than this to a conflicting one are resolved with it
@@ -186,7 +186,7 @@ def splice_revision(
     that much later, piecewise linearly between the samples, and the whole rest of the plan after
     the last sample keeps the last sample's delay (a delay is not caught up).
 
-    With ``max_speed`` (m/s; the hub passes the speed it accepts, max_speed x SPEED_SLACK) the
+    With ``max_speed`` (m/s; the hub passes max_speed x REVISION_SPEED_HEADROOM) the
     return to the plan after the estimate's end takes as long as it must to keep every segment of
     the return within it (``rejoin`` doubled, up to the plan's end; the segments the resolver made
     inside the estimate are not its business): the resolver only saw the horizon, so a return
@@ -536,17 +536,36 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
         # separation before smoothness: a revision whose smoothed displacement no longer keeps a
         # pair apart (or out of a zone) is sent unsmoothed (within the speed limits, no sliver),
         # its acceleration over PX4's limits reported
+        # the headroom kept only where it keeps the pairs as far apart as the resolver pushed them
+        # (slowed to it, a push arrives later, where the other drone may be): else all of max_speed
+        capped = [k for k in result.revised if k in splices and _at_headroom(result.revised[k], drones[k].max_speed)]
+        if capped:
+            full = {k: _feasible_splice(splices[k], cfg, smooth=True, headroom=False)[0] for k in capped}
+            target = cfg.safety_distance + cfg.margin + cfg.clearance_m - _PUSH_SLACK
+            t_traffic, t_final = _sent_traffic(drones, {**result.revised, **full}, est, active, traffic, now, cfg)
+            near_kept = _continuous_losses(final, traffic, target, cfg.tau, active)
+            near_full = _continuous_losses(t_final, t_traffic, target, cfg.tau, active)
+            if _shortfall(near_full, target) < _shortfall(near_kept, target):
+                result.revised.update(full)
+                traffic, final = t_traffic, t_final
+        # (first the speed headroom given up, then the smoothing)
         lost, n_lost = _problems(traffic, final, cfg, active, zones)
-        rough, why_rough = {}, {}
-        for k in sorted(lost & set(splices) - {k for k, _ in result.over_limits}):  # (a new slot alone: no splice)
-            rough[k], why_rough[k] = _feasible_splice(splices[k], cfg, smooth=False)
-        if rough:
+        suspects = sorted(lost & set(splices) - {k for k, _ in result.over_limits})  # (a new slot alone: no splice)
+        for smooth in (True, False):
+            rough, why_rough = {}, {}
+            for k in suspects:
+                rough[k], why_rough[k] = _feasible_splice(splices[k], cfg, smooth=smooth, headroom=False)
+            if not rough:
+                break
             trial = {**result.revised, **rough}
             t_traffic, t_final = _sent_traffic(drones, trial, est, active, traffic, now, cfg)
-            if _problems(t_traffic, t_final, cfg, active, zones)[1] < n_lost:
+            n_trial = _problems(t_traffic, t_final, cfg, active, zones)[1]
+            if n_trial < n_lost:
                 result.revised, traffic, final = trial, t_traffic, t_final
-                result.over_limits += [(k, why_rough[k] or "over PX4's acceleration / jerk limits: smoothed, "
-                                        "it no longer separated the drones") for k in sorted(rough)]
+                if not smooth:
+                    result.over_limits += [(k, why_rough[k] or "over PX4's acceleration / jerk limits: smoothed, "
+                                            "it no longer separated the drones") for k in sorted(rough)]
+                break
     if zones is not None:  # what is left inside a zone as published, after the revisions
         real = zones[0].select(zones[0].restriction == PROHIBITED)
         ev = merge_events(zone_pieces(final, traffic.owner, traffic.offsets, np.full(traffic.n_plans, zones[1]), real))
@@ -586,12 +605,31 @@ def _problems(tr: Traffic, pts: np.ndarray, cfg: HubConfig, active: list[int],
     return who, len(losses) + len(stays)
 
 
-def _feasible_splice(args: tuple, cfg: HubConfig, smooth: bool) -> tuple[np.ndarray, str | None]:
+_PUSH_SLACK = 0.01  # m under the push target (delta + margin + clearance) still taken as reached
+
+
+def _at_headroom(wp: np.ndarray, max_speed: float) -> bool:
+    """A segment of ``wp`` (n, 4) at REVISION_SPEED_HEADROOM of ``max_speed``: the splice slowed it there."""
+    d = np.diff(wp, axis=0)
+    speed = np.linalg.norm(d[:, :3], axis=1) / np.where(d[:, 3] > 0, d[:, 3], np.inf)
+    return bool((np.abs(speed - REVISION_SPEED_HEADROOM * max_speed) <= 1e-6 * max_speed).any())
+
+
+def _shortfall(near: list[tuple[int, int, float, float]], target: float) -> float:
+    """m: how far the pairs of ``near`` (closest approaches under ``target``) fall short of it, summed."""
+    return float(sum(target - c[3] for c in near))
+
+
+def _feasible_splice(args: tuple, cfg: HubConfig, smooth: bool, headroom: bool = True) -> tuple[np.ndarray, str | None]:
     """:func:`splice_revision` of one drone's resolution within its dynamic limits, and None; when
     that cannot be, the best it can be (within max_speed, no sliver: ``smooth`` False; else the
-    splice as the resolver made it) and why."""
+    splice as the resolver made it) and why. ``headroom`` False: what the splice adds may ask all
+    of max_speed (not only ``REVISION_SPEED_HEADROOM`` of it)."""
     plan, times, disp, moved, rejoin, delay, max_speed, px4 = args
-    kw = dict(delay=delay, max_speed=max_speed, limits=cfg.dynamic_limits(max_speed, px4))
+    lim = cfg.dynamic_limits(max_speed, px4)
+    if not headroom:
+        lim = replace(lim, speed_headroom=1.0)
+    kw = dict(delay=delay, max_speed=max_speed * lim.speed_headroom, limits=lim)
     why = None
     for level in ((True, False) if smooth else (False,)):
         try:
