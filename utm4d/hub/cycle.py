@@ -533,9 +533,6 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
     # the resolver's own samples), with the plans of the drones left as they are
     if result.revised:
         traffic, final = _sent_traffic(drones, result.revised, est, active, traffic, now, cfg)
-        # separation before smoothness: a revision whose smoothed displacement no longer keeps a
-        # pair apart (or out of a zone) is sent unsmoothed (within the speed limits, no sliver),
-        # its acceleration over PX4's limits reported
         # the headroom kept only where it keeps the pairs as far apart as the resolver pushed them
         # (slowed to it, a push arrives later, where the other drone may be): else all of max_speed
         capped = [k for k in result.revised if k in splices and _at_headroom(result.revised[k], drones[k].max_speed)]
@@ -548,7 +545,9 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
             if _shortfall(near_full, target) < _shortfall(near_kept, target):
                 result.revised.update(full)
                 traffic, final = t_traffic, t_final
-        # (first the speed headroom given up, then the smoothing)
+        # separation before smoothness: a revision that no longer keeps a pair apart (or out of a
+        # zone) is sent at all of max_speed, then unsmoothed (within the speed limits, no sliver),
+        # its acceleration over PX4's limits reported
         lost, n_lost = _problems(traffic, final, cfg, active, zones)
         suspects = sorted(lost & set(splices) - {k for k, _ in result.over_limits})  # (a new slot alone: no splice)
         for smooth in (True, False):
