@@ -207,3 +207,18 @@ async def test_nats_restart_loses_no_plan_or_revision(nats, tmp_path):
     while not lo.revisions.empty():
         revs.append(lo.revisions.get_nowait().revision)
     assert revs == list(range(1, lo.revision + 1))
+
+
+def test_a_shared_sample_keeps_whether_the_drone_is_in_the_air():
+    """Issue 27: the hub holds a drone on the ground rather than meeting it where it waits, and gives a
+    late one a new take-off slot; a monitor knows the drone is on the ground only if the shared sample
+    (gateway telemetry, the read views, the plan record's last sample) says so. A row from a member
+    of before (nine fields) is a drone in the air, as telemetry without in_air is."""
+    from utm4d.cluster.shared import sample_of
+
+    t_ref = 1_800_000_000.0
+    row = [t_ref + 12.5, 1.0, 2.0, 0.0, 0.0, 0.0, 0.0, 3.5, 2, False]  # as sample_list writes it
+    s = sample_of(row, t_ref)
+    assert (s.time, s.schedule_offset, s.revision, s.in_air) == (12.5, 3.5, 2, False)
+    np.testing.assert_array_equal(s.position, [1.0, 2.0, 0.0])
+    assert sample_of(row[:9], t_ref).in_air is True

@@ -426,7 +426,7 @@ class LinkRecord:
     since: float
     left_at: float | None = None
     acks: dict[str, list[Any]] = field(default_factory=dict)  # revision -> [acked_at, accepted]
-    last: list[float] | None = None  # [time, x, y, z, vx, vy, vz, schedule_offset, revision]
+    last: list[float] | None = None  # [time, x, y, z, vx, vy, vz, schedule_offset, revision, in_air] (sample_of)
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)

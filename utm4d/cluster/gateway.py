@@ -24,14 +24,13 @@ import secrets
 import time
 from typing import Any
 
-import numpy as np
 
 from .. import messages as m
 from ..hub.auth import Grant, TokenStore
-from ..hub.state import Drone, Sample
+from ..hub.state import Drone
 from ..plans import Plan
 from .bus import DRONES, EVENTS, STATS, VIEW, Bus, ClusterConfig, cancel_all, LinkRecord, PlanRecord, dumps, key_of, loads, tel_subject
-from .shared import HISTORY_KEPT, ClusterMember, RemoteLink
+from .shared import HISTORY_KEPT, ClusterMember, RemoteLink, sample_of
 from .tiles import tile_of
 
 log = logging.getLogger("utm4d.cluster")
@@ -197,7 +196,7 @@ class Gateway(ClusterMember):
             s = d.sample
             tile = tile_of(float(s.position[0]), float(s.position[1]), self.cluster.tile_size)
             body = dumps([d.id, msg.time, *map(float, s.position), *msg.velocity, float(msg.schedule_offset),
-                          int(msg.revision)])
+                          int(msg.revision), bool(msg.in_air)])
             try:
                 self._tel.put_nowait((tel_subject(tile, d.id), body))
             except asyncio.QueueFull:
@@ -280,7 +279,8 @@ class Gateway(ClusterMember):
                     continue
                 t = s[0] - self.t_ref
                 if d.sample is None or t > d.sample.time:
-                    d.sample = Sample(t, np.array(s[1:4]), np.array(s[4:7]), float(s[7]), int(s[8]))
+                    d.sample = sample_of(s, self.t_ref)
+                    d.flown = d.flown or d.sample.in_air
                     d.telemetry_count = int(count)
 
         sub = await self.bus.nc.subscribe(f"{VIEW}.>", cb=on_view)

@@ -36,8 +36,8 @@ from ..hub.config import SPEED_SLACK
 from ..hub.cycle import CycleResult
 from ..hub.state import ConflictBook, ConflictRecord, Drone, Sample, percentiles
 from ..plans import position_at
-from .bus import CONFLICTS, DRONES, EVENTS, META, STATS, TEL_STREAM, Bus, BusError, ClusterConfig, cancel_all, PlanRecord, dumps, key_of, loads, tile_subjects
-from .shared import HISTORY_KEPT, ClusterMember, RemoteLink
+from .bus import CONFLICTS, DRONES, EVENTS, META, STATS, TEL_STREAM, Bus, BusError, ClusterConfig, cancel_all, dumps, key_of, loads, tile_subjects
+from .shared import HISTORY_KEPT, ClusterMember, RemoteLink, sample_of
 from .tiles import Tile, decider, dilate, effective_priority, halo_tiles, preferred_owner, reach, tile_of
 
 log = logging.getLogger("utm4d.cluster")
@@ -138,7 +138,7 @@ class Monitor(ClusterMember):
         drone_id, t = row[0], float(row[1]) - self.t_ref
         if now - row[1] < 5.0:  # live (not a replayed last sample): gateway receipt to here, s
             self.telemetry_latency.append(now - float(row[1]), now)
-        s = Sample(t, np.array(row[2:5], dtype=float), np.array(row[5:8], dtype=float), float(row[8]), int(row[9]))
+        s = sample_of(row[1:], self.t_ref)
         self.telemetry_in += 1
         d = self.known.get(drone_id)
         if d is None:
@@ -150,12 +150,14 @@ class Monitor(ClusterMember):
             if d.sample is not None:
                 self._prev[drone_id] = d.sample
             d.sample = s
+            d.flown = d.flown or s.in_air
             d.telemetry_count += 1
 
     def on_registration(self, d: Drone, old: Drone | None) -> None:
         s = self._pending.pop(d.id, None)
         if s is not None and (d.sample is None or s.time > d.sample.time):
             d.sample = s
+            d.flown = d.flown or s.in_air
 
     def _forget_known(self, drone_id: str) -> None:
         super()._forget_known(drone_id)

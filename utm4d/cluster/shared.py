@@ -25,6 +25,14 @@ log = logging.getLogger("utm4d.cluster")
 HISTORY_KEPT = 32  # revisions listed per plan record
 
 
+def sample_of(row: list, t_ref: float) -> Sample:
+    """A sample from its shared row [UNIX time, x, y, z, vx, vy, vz, schedule_offset, revision,
+    in_air] (hub frame m, m/s, s); ``t_ref`` the UNIX time of hub t = 0. A row of nine (a member
+    from before in_air was shared) is in the air, as telemetry without in_air is."""
+    return Sample(float(row[0]) - t_ref, np.array(row[1:4], dtype=float), np.array(row[4:7], dtype=float),
+                  float(row[7]), int(row[8]), bool(row[9]) if len(row) > 9 else True)
+
+
 class RemoteLink:
     """Stands for a drone link held by another process (a gateway): the drone can hear revisions,
     which reach it through the shared state (its gateway watches the plan records)."""
@@ -182,8 +190,8 @@ class ClusterMember(Hub):
                 r.acked_at, r.accepted = float(a[0]), bool(a[1])
         d.left_at = rec.left_at
         if rec.last is not None and (d.sample is None or rec.last[0] - self.t_ref > d.sample.time):
-            t, x, y, z, vx, vy, vz, off, rv = rec.last
-            d.sample = Sample(t - self.t_ref, np.array([x, y, z]), np.array([vx, vy, vz]), float(off), int(rv))
+            d.sample = sample_of(rec.last, self.t_ref)
+            d.flown = d.flown or d.sample.in_air
         self.on_link(d, rec)
 
     # -- hooks for the roles ------------------------------------------------------------------
@@ -215,7 +223,7 @@ class ClusterMember(Hub):
         if s is None:
             return None
         return [s.time + self.t_ref, *map(float, s.position), *map(float, s.velocity), float(s.schedule_offset),
-                int(s.revision)]
+                int(s.revision), bool(s.in_air)]
 
     def cluster_view(self) -> dict[str, Any]:
         now = time.time()
