@@ -237,7 +237,9 @@ def _merge_slivers(wp: np.ndarray, t_from: float, min_segment: float, keep: np.n
         after = t > t_from + _EPS
         after[-1] = False
         can = after & ~keep
-        boxed = ~can[:-1] & ~can[1:] & ~keep[:-1] & ~after[:-1] & after[1:]  # fixed sample, kept knot
+        # a fixed sample, then a kept knot that does not begin a short segment of the plan's own
+        own_next = np.r_[keep[1:-1] & keep[2:] & (dt[1:] < min_segment - _EPS), False]
+        boxed = ~can[:-1] & ~can[1:] & ~keep[:-1] & ~after[:-1] & after[1:] & ~own_next
         bad = (dt < min_segment - _EPS) & (can[:-1] | can[1:] | boxed)
         if not bad.any():
             break

@@ -535,16 +535,23 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
         traffic, final = _sent_traffic(drones, result.revised, est, active, traffic, now, cfg)
         # the headroom kept only where it keeps the pairs as far apart as the resolver pushed them
         # (slowed to it, a push arrives later, where the other drone may be): else all of max_speed
-        capped = [k for k in result.revised if k in splices and _at_headroom(result.revised[k], drones[k].max_speed)]
+        capped = [k for k in result.revised
+                  if k in splices and _at_headroom(result.revised[k], splices[k][0], drones[k].max_speed)]
         if capped:
-            full = {k: _feasible_splice(splices[k], cfg, smooth=True, headroom=False)[0] for k in capped}
+            made = {k: _feasible_splice(splices[k], cfg, smooth=True, headroom=False) for k in capped}
+            full = {k: wp for k, (wp, _) in made.items()}
             target = cfg.safety_distance + cfg.margin + cfg.clearance_m - _PUSH_SLACK
             t_traffic, t_final = _sent_traffic(drones, {**result.revised, **full}, est, active, traffic, now, cfg)
             near_kept = _continuous_losses(final, traffic, target, cfg.tau, active)
             near_full = _continuous_losses(t_final, t_traffic, target, cfg.tau, active)
-            if _shortfall(near_full, target) < _shortfall(near_kept, target):
+            # no more pairs below the trigger, and less short of the target in all (a pair the full
+            # speed leaves below the trigger is the fallback's below to weigh, not this swap's)
+            (n_full, short_full), (n_kept, short_kept) = (_shortfall(near, target, cfg.trigger_m)
+                                                          for near in (near_full, near_kept))
+            if n_full <= n_kept and short_full < short_kept:
                 result.revised.update(full)
                 traffic, final = t_traffic, t_final
+                result.over_limits += [(k, why) for k, (_, why) in sorted(made.items()) if why]
         # separation before smoothness: a revision that no longer keeps a pair apart (or out of a
         # zone) is sent at all of max_speed, then unsmoothed (within the speed limits, no sliver),
         # its acceleration over PX4's limits reported
@@ -561,9 +568,9 @@ def monitoring_cycle(drones: list[DroneSnapshot], now: float, cfg: HubConfig,
             n_trial = _problems(t_traffic, t_final, cfg, active, zones)[1]
             if n_trial < n_lost:
                 result.revised, traffic, final = trial, t_traffic, t_final
-                if not smooth:
-                    result.over_limits += [(k, why_rough[k] or "over PX4's acceleration / jerk limits: smoothed, "
-                                            "it no longer separated the drones") for k in sorted(rough)]
+                result.over_limits += [(k, why_rough[k] or "over PX4's acceleration / jerk limits: smoothed, "
+                                        "it no longer separated the drones") for k in sorted(rough)
+                                       if why_rough[k] or not smooth]
                 break
     if zones is not None:  # what is left inside a zone as published, after the revisions
         real = zones[0].select(zones[0].restriction == PROHIBITED)
@@ -607,16 +614,25 @@ def _problems(tr: Traffic, pts: np.ndarray, cfg: HubConfig, active: list[int],
 _PUSH_SLACK = 0.01  # m under the push target (delta + margin + clearance) still taken as reached
 
 
-def _at_headroom(wp: np.ndarray, max_speed: float) -> bool:
-    """A segment of ``wp`` (n, 4) at REVISION_SPEED_HEADROOM of ``max_speed``: the splice slowed it there."""
+def _at_headroom(wp: np.ndarray, plan: np.ndarray, max_speed: float) -> bool:
+    """A segment of the revision ``wp`` (n, 4) at REVISION_SPEED_HEADROOM of ``max_speed`` that is not
+    one of the ``plan``'s own (same two knots): the splice slowed it there. (A plan revised before keeps
+    its slowed segments; one cruising at that speed is not slowed.)"""
     d = np.diff(wp, axis=0)
     speed = np.linalg.norm(d[:, :3], axis=1) / np.where(d[:, 3] > 0, d[:, 3], np.inf)
-    return bool((np.abs(speed - REVISION_SPEED_HEADROOM * max_speed) <= 1e-6 * max_speed).any())
+    at = np.flatnonzero(np.abs(speed - REVISION_SPEED_HEADROOM * max_speed) <= 1e-6 * max_speed)
+    if at.size == 0:
+        return False
+    k = np.clip(np.searchsorted(plan[:, 3], wp[at, 3]), 0, plan.shape[0] - 2)
+    own = (np.abs(plan[k, 3] - wp[at, 3]) <= _SAME_TIME) & (np.abs(plan[k + 1, 3] - wp[at + 1, 3]) <= _SAME_TIME)
+    own &= (np.abs(plan[k, :3] - wp[at, :3]).max(axis=1) <= 1e-9) & (np.abs(plan[k + 1, :3] - wp[at + 1, :3]).max(axis=1) <= 1e-9)
+    return bool((~own).any())
 
 
-def _shortfall(near: list[tuple[int, int, float, float]], target: float) -> float:
-    """m: how far the pairs of ``near`` (closest approaches under ``target``) fall short of it, summed."""
-    return float(sum(target - c[3] for c in near))
+def _shortfall(near: list[tuple[int, int, float, float]], target: float, trigger: float) -> tuple[int, float]:
+    """The pairs of ``near`` (closest approaches under ``target``) below ``trigger``, and how far m they
+    all fall short of ``target``, summed."""
+    return sum(1 for c in near if c[3] < trigger), float(sum(target - c[3] for c in near))
 
 
 def _feasible_splice(args: tuple, cfg: HubConfig, smooth: bool, headroom: bool = True) -> tuple[np.ndarray, str | None]:
